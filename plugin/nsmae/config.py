@@ -55,7 +55,6 @@ import math
 import os
 import pprint
 import re
-import secrets
 import sys
 import traceback
 import types
@@ -66,6 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from nsmae.errors import ConfigError
+from nsmae.fileio import atomic_write_text
 
 __all__ = ["Config", "ConfigDict", "CliValue", "parse_cfg_options"]
 
@@ -668,22 +668,6 @@ class _Writer:
         return open_ + "\n" + "".join(f"{inner}{', '.join(line)},\n" for line in lines) + _INDENT * level + close
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so that a reader sees the old file or the whole new one, never a part."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        # os.open with 0o666 lets the umask set the mode, as for any new file.
-        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 # --------------------------------------------------------------------------------- Config
 class Config:
     """A loaded config: a top-level :class:`ConfigDict` plus the file it came from.
@@ -856,4 +840,4 @@ class Config:
         path = Path(path)
         if path.suffix != ".py":
             raise ConfigError(f"Config.dump writes a Python file; {path} must end in .py")
-        _atomic_write(path, self.pretty_text)
+        atomic_write_text(path, self.pretty_text)

@@ -1,0 +1,87 @@
+"""Atomic file writes: a reader (or a crash) sees the old file or the whole new one, never a part.
+
+Every output nsmae writes (checkpoints, configs, metrics, predictions, label
+files) goes through :func:`atomic_open`: the data goes to a temporary file in
+the same directory, is flushed and fsync'ed, then renamed over the target
+(``os.replace`` is atomic on POSIX) and the directory entry is fsync'ed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+
+def _replace(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """``os.replace``; its own function so that tests can inject a crash between write and rename."""
+    os.replace(src, dst)
+
+
+def fsync_dir(directory: str | os.PathLike) -> None:
+    """Persist a directory entry (after a rename); silently skipped where the OS does not allow it."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "w", encoding: str | None = "utf-8") -> Iterator[IO]:
+    """``with atomic_open(path, 'w') as f: ...`` writes ``path`` atomically; on error the target is untouched."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open supports modes 'w' and 'wb', got {mode!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, encoding=None if mode == "wb" else encoding) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        _replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    with atomic_open(path, "w") as f:
+        f.write(text)
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with tensors / arrays as lists and non-finite floats as None (JSON has no NaN)."""
+    import numpy as np  # local: keep this module importable without the heavy stack
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        obj = obj.detach().cpu().tolist()
+    elif isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 1) -> None:
+    """Write ``json_safe(obj)`` as JSON atomically (NaN and inf become null)."""
+    atomic_write_text(path, json.dumps(json_safe(obj), indent=indent, allow_nan=False) + "\n")

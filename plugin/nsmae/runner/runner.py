@@ -1,0 +1,632 @@
+"""The training runner: one compact loop for epoch- and iteration-based schedules.
+
+See :mod:`nsmae.runner` for the model / dataset / metric contract and the
+config keys it reads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import re
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from nsmae.config import Config
+from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
+from nsmae.fileio import atomic_write_json, json_safe
+from nsmae.registry import HOOKS, METRICS, MODELS
+from nsmae.runner import dist
+from nsmae.runner.checkpoint import (
+    atomic_link_or_copy,
+    atomic_torch_save,
+    find_latest_checkpoint,
+    get_rng_state,
+    load_checkpoint_file,
+    load_weights,
+    set_rng_state,
+)
+from nsmae.runner.data import ResumableDistributedSampler, batches_per_epoch, build_dataloader
+from nsmae.runner.hooks import Hook
+from nsmae.runner.logger import RunLogger
+from nsmae.runner.optim import build_optimizer, build_scheduler
+
+_LESS_IS_BETTER = re.compile(r"(loss|err|rmse|absrel|mae|mse|ate|ase|aoe|ave|aae)", re.IGNORECASE)
+
+
+class _Dispatch(nn.Module):
+    """Routes ``forward(batch, mode)`` to ``loss`` / ``predict`` so DDP's forward hooks run."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.module = model
+
+    def forward(self, batch: dict, mode: str = "loss"):
+        return self.module.loss(batch) if mode == "loss" else self.module.predict(batch)
+
+
+def to_device(obj: Any, device: torch.device) -> Any:
+    """Move every tensor inside nested dicts / lists / tuples to ``device``."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, Mapping):
+        return {k: to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [to_device(v, device) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(to_device(v, device) for v in obj)
+    return obj
+
+
+def seed_everything(seed: int, deterministic: bool = False) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False
+
+
+def _sample_ids(batch: Mapping) -> list:
+    for key in ("sample_idx", "sample_token", "token", "sample_id", "idx"):
+        if key in batch:
+            v = batch[key]
+            return v.tolist() if isinstance(v, torch.Tensor) else list(v)
+    return ["<batch has no sample_idx / sample_token key>"]
+
+
+class Runner:
+    """Builds everything a run needs from a :class:`~nsmae.config.Config` and trains or tests.
+
+    Args:
+        cfg: the merged config (``work_dir`` must be set).
+        launcher: ``'none'`` or ``'pytorch'`` (torchrun + DDP).
+    """
+
+    def __init__(self, cfg: Config, launcher: str = "none"):
+        self.cfg = cfg
+        self.launcher = launcher
+        self.device = dist.init_dist(launcher, backend=(cfg.get("env_cfg") or {}).get("dist_backend"))
+        self.rank, self.world_size = dist.get_rank(), dist.get_world_size()
+        randomness = dict(cfg.get("randomness") or {})
+        self.seed = int(randomness.get("seed", 0) if randomness.get("seed") is not None else 0)
+        self.deterministic = bool(randomness.get("deterministic", False))
+        self.work_dir = Path(cfg.get("work_dir") or "work_dirs/default")
+        self.epoch = 0  # completed epochs
+        self.iter = 0  # completed training iterations (batches), over the whole run
+        self.inner_iter = 0  # completed iterations of the current epoch
+        self.best: dict[str, Any] = {}
+        self.early_stop_state = {"bad_evals": 0}
+        self.should_stop = False
+        self.logger: RunLogger | None = None
+        self.hooks: list[Hook] = []
+
+    # ------------------------------------------------------------------ setup
+    def _prepare_work_dir(self) -> None:
+        if dist.is_main_process():
+            try:
+                self.work_dir.mkdir(parents=True, exist_ok=True)
+                probe = self.work_dir / f".write_probe_{os.getpid()}"
+                probe.write_text("ok")
+                probe.unlink()
+            except OSError as e:
+                raise ConfigError(
+                    f"work dir {self.work_dir} is not writable ({e.strerror or e}); choose another with --work-dir"
+                ) from e
+        dist.barrier()
+
+    def _build_model(self) -> nn.Module:
+        if "model" not in self.cfg:
+            raise ConfigError(f"{self.cfg.filename}: the config has no 'model' dict")
+        model = MODELS.build(self.cfg.model, path="model")
+        for method in ("loss", "predict"):
+            if not callable(getattr(model, method, None)):
+                raise ConfigError(
+                    f"model {type(model).__name__} has no {method}(batch) method; every model the runner trains "
+                    f"implements loss(batch) -> dict[str, Tensor] and predict(batch) -> list (see nsmae.runner)"
+                )
+        return model.to(self.device)
+
+    def _build_hooks(self) -> list[Hook]:
+        hooks = []
+        for i, h in enumerate(self.cfg.get("custom_hooks") or []):
+            hook = HOOKS.build(h, path=f"custom_hooks[{i}]")
+            if not isinstance(hook, Hook):
+                raise ConfigError(f"custom_hooks[{i}]: {type(hook).__name__} is not a nsmae.runner.Hook")
+            hooks.append(hook)
+        return sorted(hooks, key=lambda h: h.priority)
+
+    def call_hook(self, name: str, *args) -> None:
+        for h in self.hooks:
+            getattr(h, name)(self, *args)
+
+    def _build_evaluators(self, key: str) -> list:
+        cfg = self.cfg.get(key)
+        if cfg is None:
+            return []
+        cfgs = cfg if isinstance(cfg, list | tuple) else [cfg]
+        return [METRICS.build(c, path=f"{key}[{i}]" if len(cfgs) > 1 else key) for i, c in enumerate(cfgs)]
+
+    def _setup_amp(self) -> None:
+        amp = dict(self.cfg.get("amp") or {})
+        self.amp_enabled = bool(amp.get("enabled", False))
+        dtype_name = amp.get("dtype", "bfloat16")
+        if dtype_name not in ("bfloat16", "float16"):
+            raise ConfigError(f"amp.dtype must be 'bfloat16' or 'float16', got {dtype_name!r}")
+        if self.amp_enabled and self.device.type == "cpu" and dtype_name == "float16":
+            raise ConfigError("amp.dtype='float16' needs CUDA; use 'bfloat16' on the CPU")
+        self.amp_dtype = getattr(torch, dtype_name)
+
+    def _train_setup(self) -> None:
+        cfg = self.cfg
+        train_cfg = dict(cfg.get("train_cfg") or {})
+        self.by_epoch = bool(train_cfg.pop("by_epoch", True))
+        if self.by_epoch:
+            if "max_epochs" not in train_cfg:
+                raise ConfigError("train_cfg needs max_epochs (or by_epoch=False with max_iters)")
+            self.max_epochs = int(train_cfg.pop("max_epochs"))
+            self.max_iters = None
+        else:
+            if "max_iters" not in train_cfg:
+                raise ConfigError("train_cfg with by_epoch=False needs max_iters")
+            self.max_iters = int(train_cfg.pop("max_iters"))
+            self.max_epochs = None
+        self.val_interval = int(train_cfg.pop("val_interval", 1))
+        self.val_begin = int(train_cfg.pop("val_begin", 1))
+        if train_cfg:
+            raise ConfigError(f"train_cfg: unknown keys {sorted(train_cfg)}; accepted: by_epoch, max_epochs, "
+                              f"max_iters, val_interval, val_begin")
+
+        ck = dict(cfg.get("checkpoint") or {})
+        self.ckpt_interval = int(ck.pop("interval", 1))
+        self.ckpt_by_epoch = bool(ck.pop("by_epoch", self.by_epoch))
+        self.max_keep_ckpts = int(ck.pop("max_keep_ckpts", -1))
+        self.save_best = ck.pop("save_best", None)
+        self.best_rule = ck.pop("rule", None)
+        self.save_last = bool(ck.pop("save_last", True))
+        if ck:
+            raise ConfigError(f"checkpoint: unknown keys {sorted(ck)}; accepted: interval, by_epoch, "
+                              f"max_keep_ckpts, save_best, rule, save_last")
+        es = cfg.get("early_stopping")
+        self.early_stopping = dict(es) if es else None
+        if self.early_stopping is not None:
+            unknown = set(self.early_stopping) - {"monitor", "rule", "patience", "min_delta"}
+            if unknown or "monitor" not in self.early_stopping:
+                raise ConfigError("early_stopping = dict(monitor=<metric>, rule='greater'|'less', patience=5, "
+                                  f"min_delta=0.0); got {dict(self.early_stopping)}")
+        self.log_interval = int((cfg.get("log_config") or {}).get("interval", 10))
+
+        ow = dict(cfg.get("optim_wrapper") or {})
+        if not ow:
+            raise ConfigError("the config has no optim_wrapper = dict(optimizer=dict(type='AdamW', lr=...))")
+        self.accum = int(ow.get("accumulative_counts", 1))
+        if self.accum < 1:
+            raise ConfigError(f"optim_wrapper.accumulative_counts must be >= 1, got {self.accum}")
+        clip = ow.get("clip_grad")
+        self.clip_grad = dict(clip) if clip else None
+        self._setup_amp()
+
+        # Model, data, optimisation.
+        self.model = self._build_model()
+        load_from = cfg.get("load_from")
+        if load_from:
+            lc = dict(cfg.get("load_cfg") or {})
+            load_weights(self.model, load_from, prefix_map=lc.get("prefix_map"), strict=bool(lc.get("strict", False)),
+                         logger=self.logger)
+        if self.world_size > 1:
+            wrapper_cfg = dict(cfg.get("model_wrapper_cfg") or {})
+            ddp_kwargs = {"find_unused_parameters": bool(wrapper_cfg.get("find_unused_parameters", False))}
+            if self.device.type == "cuda":
+                ddp_kwargs["device_ids"] = [self.device.index]
+            self.wrapped = nn.parallel.DistributedDataParallel(_Dispatch(self.model), **ddp_kwargs)
+        else:
+            self.wrapped = _Dispatch(self.model)
+
+        if "train_dataloader" not in cfg:
+            raise ConfigError("the config has no train_dataloader")
+        self.train_loader = build_dataloader(cfg.train_dataloader, train=True, seed=self.seed, path="train_dataloader")
+        # The loader draws its base seed from its own generator, never from the
+        # global RNG, so a resumed run's dropout / masking draws match.
+        self.loader_gen = torch.Generator()
+        self.train_loader.generator = self.loader_gen
+        self.val_loader = None
+        self.evaluators = self._build_evaluators("val_evaluator")
+        if cfg.get("val_dataloader") is not None and self.evaluators:
+            self.val_loader = build_dataloader(cfg.val_dataloader, train=False, seed=self.seed, path="val_dataloader")
+        self.bpe = batches_per_epoch(self.train_loader)
+        self.total_iters = self.max_iters if not self.by_epoch else self.max_epochs * self.bpe
+
+        self.optimizer = build_optimizer(self.model, ow)
+        self.scheduler = build_scheduler(self.optimizer, cfg.get("param_scheduler"), self._count_optimizer_steps())
+        use_scaler = self.amp_enabled and self.amp_dtype == torch.float16
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
+        self.hooks = self._build_hooks()
+
+        # 'auto' picks the first metric the evaluators return, at the first evaluation.
+        self.save_best_auto = self.save_best == "auto"
+
+    def _count_optimizer_steps(self) -> int:
+        """Optimizer steps in the whole run (an epoch's remainder of an accumulation window steps too)."""
+        steps, done = 0, 0
+        while done < self.total_iters:
+            n = min(self.bpe, self.total_iters - done)
+            steps += math.ceil(n / self.accum)
+            done += n
+        return steps
+
+    # ----------------------------------------------------------- checkpoints
+    def _checkpoint(self) -> dict:
+        ckpt = {
+            "meta": {
+                "epoch": self.epoch,
+                "iter": self.iter,
+                "inner_iter": self.inner_iter,
+                "seed": self.seed,
+                "world_size": self.world_size,
+                "best": dict(self.best),
+                "early_stop": dict(self.early_stop_state),
+                "config": self.cfg.pretty_text,
+                "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+            },
+            "state_dict": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
+            "scaler": self.scaler.state_dict(),
+            "rng": get_rng_state(),
+        }
+        self.call_hook("before_save_checkpoint", ckpt)
+        return ckpt
+
+    def save_checkpoint(self, name: str, keep: bool = True) -> Path | None:
+        """Write ``<work_dir>/<name>`` atomically (rank 0) and point ``latest.pth`` at it."""
+        path = self.work_dir / name
+        if dist.is_main_process():
+            atomic_torch_save(self._checkpoint(), path)
+            atomic_link_or_copy(path, self.work_dir / "latest.pth")
+            if keep and self.max_keep_ckpts > 0:
+                self._prune(name.split("_")[0])
+        dist.barrier()
+        return path
+
+    def _prune(self, kind: str) -> None:
+        found = sorted(
+            (int(m.group(1)), p) for p in self.work_dir.glob(f"{kind}_*.pth")
+            if (m := re.match(rf"^{kind}_(\d+)\.pth$", p.name))
+        )
+        for _, p in found[: max(0, len(found) - self.max_keep_ckpts)]:
+            p.unlink(missing_ok=True)
+
+    def resume(self, path: str | os.PathLike | None) -> None:
+        """Restore model, optimizer, scheduler, scaler, counters, RNG and sampler position."""
+        if path in (None, "auto"):
+            found = find_latest_checkpoint(self.work_dir)
+            if found is None:
+                self.logger.info(f"resume: no checkpoint in {self.work_dir}; starting from scratch")
+                return
+            path = found
+        ckpt = load_checkpoint_file(path, map_location="cpu")
+        missing = [k for k in ("meta", "state_dict", "optimizer", "rng") if k not in ckpt]
+        if missing:
+            raise CheckpointError(f"cannot resume from {path}: it lacks {missing} (is it a weights-only export? "
+                                  f"use --load-from for those)")
+        try:
+            self.model.load_state_dict(ckpt["state_dict"])
+        except RuntimeError as e:
+            raise CheckpointError(f"cannot resume from {path}: its weights do not fit the model: {e}") from e
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        if self.scheduler is not None and ckpt.get("scheduler") is not None:
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+        if ckpt.get("scaler"):
+            self.scaler.load_state_dict(ckpt["scaler"])
+        meta = ckpt["meta"]
+        self.epoch, self.iter, self.inner_iter = int(meta["epoch"]), int(meta["iter"]), int(meta["inner_iter"])
+        self.best = dict(meta.get("best") or {})
+        self.early_stop_state = dict(meta.get("early_stop") or {"bad_evals": 0})
+        if int(meta.get("world_size", self.world_size)) != self.world_size:
+            self.logger.warning(f"resume: checkpoint was written with world size {meta.get('world_size')}, now "
+                                f"{self.world_size}; the rest of the epoch's sample order will differ")
+        set_rng_state(ckpt["rng"])
+        self.call_hook("after_load_checkpoint", ckpt)
+        self.logger.info(f"resumed from {path} at epoch {self.epoch}, iteration {self.iter}")
+
+    # ------------------------------------------------------------------ train
+    def train(self, resume: str | None = None) -> dict[str, float]:
+        """Train to the end of the schedule (or an early stop); returns the last validation metrics."""
+        self._prepare_work_dir()
+        self.logger = RunLogger(self.work_dir)
+        seed_everything(self.seed + self.rank, self.deterministic)
+        cfg_name = Path(self.cfg.filename).stem if self.cfg.filename else "config"
+        if dist.is_main_process():
+            self.cfg.dump(self.work_dir / f"{cfg_name}.py")
+        self._train_setup()
+        self.logger.info(
+            f"training {type(self.model).__name__} on {self.device} x{self.world_size}: "
+            f"{sum(p.numel() for p in self.model.parameters()):,} parameters, {self.bpe} batches per epoch, "
+            f"work dir {self.work_dir}"
+        )
+        if resume is not None:
+            self.resume(resume)
+        self.call_hook("before_run")
+        last_metrics: dict[str, float] = {}
+        try:
+            while not self._done() and not self.should_stop:
+                metrics = self._train_epoch()
+                last_metrics = metrics or last_metrics
+        finally:
+            self.call_hook("after_run")
+            self.logger.info(f"finished at epoch {self.epoch}, iteration {self.iter}; outputs in {self.work_dir}")
+            self.logger.close()
+        return last_metrics
+
+    def _done(self) -> bool:
+        return self.iter >= self.total_iters
+
+    def _train_epoch(self) -> dict[str, float]:
+        model, loader = self.model, self.train_loader
+        model.train()
+        sampler = loader.sampler
+        assert isinstance(sampler, ResumableDistributedSampler)
+        sampler.set_epoch(self.epoch)
+        sampler.set_start(self.inner_iter * loader.batch_size)
+        if loader.worker_init_fn is not None:
+            loader.worker_init_fn.set_epoch(self.epoch)
+        self.loader_gen.manual_seed(self.seed * 1_000_003 + self.epoch)
+        n_this_epoch = self.bpe if not self.max_iters else min(self.bpe, self.max_iters - self.iter + self.inner_iter)
+        self.call_hook("before_train_epoch")
+        bar = tqdm(total=n_this_epoch, initial=self.inner_iter, disable=not dist.is_main_process(),
+                   desc=f"epoch {self.epoch + 1}" + (f"/{self.max_epochs}" if self.max_epochs else ""),
+                   dynamic_ncols=True, leave=False)
+        t0 = time.perf_counter()
+        window: dict[str, list[float]] = {}
+        metrics: dict[str, float] = {}
+        for batch in loader:
+            if self.inner_iter >= n_this_epoch:
+                break
+            batch = to_device(batch, self.device)
+            self.call_hook("before_train_iter", self.inner_iter, batch)
+            outputs = self._train_step(batch, n_this_epoch)
+            self.inner_iter += 1
+            self.iter += 1
+            for k, v in outputs.items():
+                window.setdefault(k, []).append(v)
+            bar.update(1)
+            bar.set_postfix(loss=f"{outputs['loss']:.4g}")
+            self.call_hook("after_train_iter", self.inner_iter - 1, batch, outputs)
+            if self.iter % self.log_interval == 0 or self.inner_iter == n_this_epoch:
+                self._log_train(window, t0)
+                window, t0 = {}, time.perf_counter()
+            at_step_boundary = self.inner_iter % self.accum == 0 or self.inner_iter == n_this_epoch
+            if not self.by_epoch and self.val_loader is not None and self.iter % self.val_interval == 0:
+                metrics = self._validate_and_track()
+            if not self.ckpt_by_epoch and self.iter % self.ckpt_interval == 0 and at_step_boundary:
+                self.save_checkpoint(f"iter_{self.iter}.pth")
+            if self._done() or self.should_stop:
+                break
+        bar.close()
+        epoch_finished = self.inner_iter >= self.bpe
+        if epoch_finished:
+            self.epoch += 1
+            self.inner_iter = 0
+            self.call_hook("after_train_epoch")
+            if (self.by_epoch and self.val_loader is not None and self.epoch >= self.val_begin
+                    and self.epoch % self.val_interval == 0):
+                metrics = self._validate_and_track()
+            if self.ckpt_by_epoch and (self.epoch % self.ckpt_interval == 0 or self._done() or self.should_stop):
+                self.save_checkpoint(f"epoch_{self.epoch}.pth")
+        if (self._done() or self.should_stop) and self.save_last and not (epoch_finished and self.ckpt_by_epoch):
+            name = f"iter_{self.iter}.pth"
+            if not (self.work_dir / name).exists():
+                self.save_checkpoint(name)
+        return metrics
+
+    def _train_step(self, batch: dict, n_this_epoch: int) -> dict[str, float]:
+        # Accumulation windows restart every epoch; the epoch's last window may be
+        # shorter, and each step averages the gradients of its own window.
+        window_start = self.inner_iter - self.inner_iter % self.accum
+        window_len = min(self.accum, n_this_epoch - window_start)
+        step_now = self.inner_iter + 1 == window_start + window_len
+        sync = contextlib.nullcontext()
+        if isinstance(self.wrapped, nn.parallel.DistributedDataParallel) and not step_now:
+            sync = self.wrapped.no_sync()
+        autocast = torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_enabled)
+        with sync:
+            with autocast:
+                losses = self.wrapped(batch, mode="loss")
+            total, log_vars = self._parse_losses(losses, batch)
+            self.scaler.scale(total / window_len).backward()
+        if step_now:
+            if self.clip_grad:
+                self.scaler.unscale_(self.optimizer)
+                norm = nn.utils.clip_grad_norm_(self.model.parameters(), **self.clip_grad)
+                log_vars["grad_norm"] = float(norm)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.scheduler is not None:
+                self.scheduler.step()
+        return log_vars
+
+    def _parse_losses(self, losses: Mapping, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
+        if not isinstance(losses, Mapping):
+            raise ConfigError(f"{type(self.model).__name__}.loss(batch) must return a dict of tensors, "
+                              f"got {type(losses).__name__}")
+        log_vars: dict[str, torch.Tensor] = {}
+        for k, v in losses.items():
+            if isinstance(v, torch.Tensor):
+                log_vars[k] = v.mean()
+            elif isinstance(v, list | tuple) and all(isinstance(x, torch.Tensor) for x in v):
+                log_vars[k] = sum(x.mean() for x in v)
+            elif isinstance(v, int | float):
+                log_vars[k] = torch.tensor(float(v), device=self.device)
+            else:
+                raise ConfigError(f"{type(self.model).__name__}.loss returned {k!r} of type {type(v).__name__}; "
+                                  f"expected a tensor or a list of tensors")
+        loss_keys = [k for k in log_vars if k.startswith("loss")]
+        if not loss_keys:
+            raise ConfigError(f"{type(self.model).__name__}.loss returned no entry whose key starts with 'loss' "
+                              f"(got {sorted(log_vars)}); the runner optimises the sum of those")
+        total = sum(log_vars[k] for k in loss_keys)
+        finite = torch.stack([torch.isfinite(log_vars[k].detach().float()).all() for k in log_vars]).all()
+        if dist.is_distributed():
+            flag = finite.to(torch.int32).to(self.device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
+            finite = flag.bool()
+        if not bool(finite):
+            terms = {k: float(v.detach().float()) for k, v in log_vars.items()}
+            raise NonFiniteLossError(
+                f"non-finite loss at epoch {self.epoch + 1}, iteration {self.iter + 1} (rank {self.rank}): "
+                f"terms {terms}; samples {_sample_ids(batch)}. Lower the learning rate, enable clip_grad, or check "
+                f"these samples."
+            )
+        values = {k: float(v.detach().float()) for k, v in log_vars.items()}
+        values["loss"] = float(total.detach().float())
+        return total, values
+
+    def _log_train(self, window: Mapping[str, list[float]], t0: float) -> None:
+        n = max(1, len(next(iter(window.values()))) if window else 1)
+        means = {k: float(np.mean(v)) for k, v in window.items()}
+        means = dist.all_reduce_mean(means, self.device)
+        lr = self.optimizer.param_groups[0]["lr"]
+        dt = (time.perf_counter() - t0) / n
+        eta = dt * (self.total_iters - self.iter)
+        self.logger.scalars("train", self.iter, {"lr": lr, "time": dt, **means}, epoch=self.epoch + 1,
+                            inner_iter=self.inner_iter)
+        terms = "  ".join(f"{k}: {v:.4g}" for k, v in means.items())
+        where = f"Epoch [{self.epoch + 1}][{self.inner_iter}/{self.bpe}]" if self.by_epoch else \
+            f"Iter [{self.iter}/{self.total_iters}]"
+        self.logger.info(f"{where}  lr: {lr:.3e}  eta: {_fmt_time(eta)}  time: {dt:.3f}s  {terms}")
+
+    # ------------------------------------------------------------- evaluate
+    @torch.no_grad()
+    def evaluate(self, loader, evaluators: list, collect: bool = False) -> tuple[dict[str, float], list]:
+        """Run ``predict`` over ``loader``; gather metric results over ranks; returns (metrics, predictions)."""
+        self.model.eval()
+        for m in evaluators:
+            m.reset()
+        predictions: list = []
+        autocast = torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_enabled)
+        for batch in tqdm(loader, desc="eval", disable=not dist.is_main_process(), dynamic_ncols=True, leave=False):
+            batch = to_device(batch, self.device)
+            with autocast:
+                preds = self.model.predict(batch)
+            if not isinstance(preds, list):
+                raise ConfigError(f"{type(self.model).__name__}.predict must return a list (one entry per sample), "
+                                  f"got {type(preds).__name__}")
+            for m in evaluators:
+                m.process(batch, preds)
+            if collect:
+                predictions.extend(json_safe(preds))
+        metrics: dict[str, float] = {}
+        for m in evaluators:
+            gathered = [r for part in dist.all_gather_object(m.results) for r in part]
+            result = m.evaluate(gathered) if dist.is_main_process() else None
+            metrics.update(dist.broadcast_object(result))
+        if collect:
+            predictions = [p for part in dist.all_gather_object(predictions) for p in part]
+        self.model.train()
+        return metrics, predictions
+
+    def _validate_and_track(self) -> dict[str, float]:
+        self.call_hook("before_val")
+        metrics, _ = self.evaluate(self.val_loader, self.evaluators)
+        self.logger.scalars("val", self.iter, metrics, epoch=self.epoch)
+        self.logger.info("val " + "  ".join(f"{k}: {v:.4f}" if isinstance(v, float) else f"{k}: {v}"
+                                            for k, v in metrics.items()))
+        self.call_hook("after_val", metrics)
+        if metrics:
+            self._track_best(metrics)
+            self._track_early_stop(metrics)
+        return metrics
+
+    @staticmethod
+    def _rule_for(name: str, rule: str | None) -> str:
+        if rule is not None:
+            if rule not in ("greater", "less"):
+                raise ConfigError(f"rule must be 'greater' or 'less', got {rule!r}")
+            return rule
+        return "less" if _LESS_IS_BETTER.search(name) else "greater"
+
+    def _metric(self, metrics: Mapping, name: str, where: str) -> float:
+        if name not in metrics:
+            raise ConfigError(f"{where}: metric {name!r} is not among the evaluation results {sorted(metrics)}")
+        return float(metrics[name])
+
+    def _track_best(self, metrics: Mapping[str, float]) -> None:
+        if self.save_best_auto:
+            self.save_best, self.save_best_auto = next(iter(metrics)), False
+        name = self.save_best
+        if not name:
+            return
+        value = self._metric(metrics, name, "checkpoint.save_best")
+        rule = self._rule_for(name, self.best_rule)
+        prev = self.best.get("value")
+        if prev is None or (value > prev if rule == "greater" else value < prev):
+            self.best = {"metric": name, "value": value, "epoch": self.epoch, "iter": self.iter}
+            fname = f"best_{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}.pth"
+            if dist.is_main_process():
+                atomic_torch_save(self._checkpoint(), self.work_dir / fname)
+            dist.barrier()
+            self.logger.info(f"new best {name} = {value:.4f}: saved {fname}")
+
+    def _track_early_stop(self, metrics: Mapping[str, float]) -> None:
+        es = self.early_stopping
+        if not es:
+            return
+        name = es["monitor"]
+        value = self._metric(metrics, name, "early_stopping.monitor")
+        rule = self._rule_for(name, es.get("rule"))
+        min_delta = float(es.get("min_delta", 0.0))
+        best = self.early_stop_state.get("best")
+        improved = best is None or (value > best + min_delta if rule == "greater" else value < best - min_delta)
+        if improved:
+            self.early_stop_state = {"best": value, "bad_evals": 0}
+        else:
+            self.early_stop_state["bad_evals"] = int(self.early_stop_state.get("bad_evals", 0)) + 1
+            if self.early_stop_state["bad_evals"] >= int(es.get("patience", 5)):
+                self.should_stop = True
+                self.logger.info(f"early stopping: {name} has not improved on {best:.4f} for "
+                                 f"{self.early_stop_state['bad_evals']} evaluations")
+
+    # ------------------------------------------------------------------ test
+    def test(self, checkpoint: str | os.PathLike, out: str | os.PathLike | None = None) -> dict[str, float]:
+        """Evaluate ``checkpoint`` on ``test_dataloader`` (or ``val_dataloader``); optionally write results."""
+        self.logger = RunLogger(None)
+        seed_everything(self.seed, self.deterministic)
+        self._setup_amp()
+        self.model = self._build_model()
+        load_weights(self.model, checkpoint, strict=True, logger=self.logger)
+        key = "test_dataloader" if self.cfg.get("test_dataloader") is not None else "val_dataloader"
+        if self.cfg.get(key) is None:
+            raise ConfigError("the config has neither test_dataloader nor val_dataloader")
+        ev_key = "test_evaluator" if self.cfg.get("test_evaluator") is not None else "val_evaluator"
+        evaluators = self._build_evaluators(ev_key)
+        loader = build_dataloader(self.cfg[key], train=False, seed=self.seed, path=key)
+        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None)
+        if dist.is_main_process():
+            if metrics:
+                width = max(len(k) for k in metrics)
+                print("\n".join(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}"
+                                for k, v in metrics.items()))
+            if out is not None:
+                atomic_write_json(out, {"checkpoint": str(checkpoint), "metrics": metrics, "predictions": predictions})
+                print(f"results written to {out}")
+        self.logger.close()
+        return metrics
+
+
+def _fmt_time(seconds: float) -> str:
+    seconds = int(max(0, seconds))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}"
