@@ -19,3 +19,4 @@ checkpoint = dict(interval=1, max_keep_ckpts=2, save_best="r2")
 early_stopping = dict(monitor="r2", patience=3, min_delta=1e-4)
 log_config = dict(interval=20)
 randomness = dict(seed=0, deterministic=False)
+custom_hooks = [dict(type="LearningCurveHook", interval=1)]

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from nsmae import register_all_modules
 from nsmae.config import Config
 from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
 from nsmae.fileio import atomic_write_json, json_safe
@@ -95,6 +96,7 @@ class Runner:
     """
 
     def __init__(self, cfg: Config, launcher: str = "none"):
+        register_all_modules()
         self.cfg = cfg
         self.launcher = launcher
         self.device = dist.init_dist(launcher, backend=(cfg.get("env_cfg") or {}).get("dist_backend"))

@@ -1,0 +1,110 @@
+"""Learning curves: every logged loss term and metric of a run, from its ``*.log.json`` files."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+
+from nsmae.errors import DataError
+from nsmae.fileio import atomic_open
+from nsmae.registry import HOOKS
+from nsmae.runner.hooks import Hook
+
+_SKIP = {"mode", "epoch", "inner_iter", "step", "time", "lr"}
+
+
+def read_log_json(work_dir: str | os.PathLike) -> dict[str, dict[str, list[tuple[int, float]]]]:
+    """``{mode: {key: [(step, value), ...]}}`` from every ``*.log.json`` in ``work_dir``.
+
+    A resumed run appends a new log file; where two files log the same step,
+    the later file (the resumed run) wins, so the curve has no duplicate steps.
+    """
+    files = sorted(Path(work_dir).glob("*.log.json"))
+    if not files:
+        raise DataError(f"no *.log.json files in {work_dir}")
+    series: dict[str, dict[str, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
+    for f in files:
+        lines = f.read_text().splitlines()
+        for n, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:  # a run killed mid-write leaves a partial last line
+                if n == len(lines):
+                    continue
+                raise DataError(f"{f}:{n}: not a JSON object ({e})") from e
+            mode, step = rec.get("mode"), rec.get("step")
+            if mode is None or step is None:
+                continue
+            for k, v in rec.items():
+                if k in _SKIP or not isinstance(v, int | float) or isinstance(v, bool):
+                    continue
+                series[mode][k][int(step)] = float(v)
+    return {m: {k: sorted(d.items()) for k, d in keys.items()} for m, keys in series.items()}
+
+
+def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
+    """Plot every training loss term (log scale where positive) and every validation metric to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = read_log_json(work_dir)
+    train = {k: v for k, v in series.get("train", {}).items() if k.startswith("loss") or k.endswith("_err")}
+    val = series.get("val", {})
+    panels = [("train", k, v) for k, v in sorted(train.items())] + [("val", k, v) for k, v in sorted(val.items())]
+    if not panels:
+        raise DataError(f"{work_dir}: the logs hold no loss terms or metrics to plot")
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, (mode, key, pts) in zip(axes.flat, panels):
+        steps, values = zip(*pts)
+        ax.plot(steps, values, marker="o" if mode == "val" or len(pts) < 30 else None, ms=3,
+                color="tab:blue" if mode == "train" else "tab:orange")
+        if mode == "train" and all(v > 0 for v in values) and max(values) / max(min(values), 1e-12) > 20:
+            ax.set_yscale("log")
+        ax.set_title(f"{mode}: {key}", fontsize=9)
+        ax.set_xlabel("iteration", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.suptitle(f"learning curves: {Path(work_dir).name}", fontsize=10)
+    fig.tight_layout()
+    out = Path(out) if out else Path(work_dir) / "learning_curves.png"
+    with atomic_open(out, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+    return out
+
+
+@HOOKS.register_module()
+class LearningCurveHook(Hook):
+    """Writes ``learning_curves.png`` in the work dir after every ``interval`` epochs and at the end."""
+
+    priority = 90
+
+    def __init__(self, interval: int = 1):
+        self.interval = interval
+
+    def _plot(self, runner) -> None:
+        from nsmae.runner.dist import is_main_process
+
+        if is_main_process():
+            try:
+                plot_learning_curves(runner.work_dir)
+            except DataError:
+                pass  # nothing logged yet
+
+    def after_train_epoch(self, runner) -> None:
+        if runner.epoch % self.interval == 0:
+            self._plot(runner)
+
+    def after_run(self, runner) -> None:
+        self._plot(runner)

@@ -1,0 +1,35 @@
+"""Learning curves from run logs: resumed runs do not duplicate steps; a killed run's partial line is tolerated."""
+
+import json
+
+import pytest
+
+from nsmae.errors import DataError
+from nsmae.visualization import plot_learning_curves, read_log_json
+
+
+def _write(path, records, tail=""):
+    path.write_text("".join(json.dumps(r) + "\n" for r in records) + tail)
+
+
+def test_resumed_logs_merge_by_step_and_plot(tmp_path):
+    first = [{"mode": "train", "step": s, "epoch": 1, "loss": 10.0 / s, "loss_color": 5.0 / s, "lr": 1e-3}
+             for s in (1, 2, 3, 4)]
+    # The resumed run restarts from step 3's checkpoint and logs steps 3..5 again.
+    second = [{"mode": "train", "step": s, "epoch": 1, "loss": 1.0, "loss_color": 0.5} for s in (3, 4, 5)]
+    second.append({"mode": "val", "step": 5, "epoch": 1, "mAP": 0.25})
+    _write(tmp_path / "20260101_000000.log.json", first, tail='{"mode": "train", "st')  # killed mid-line
+    _write(tmp_path / "20260101_000100.log.json", second)
+    series = read_log_json(tmp_path)
+    assert series["train"]["loss"] == [(1, 10.0), (2, 5.0), (3, 1.0), (4, 1.0), (5, 1.0)]
+    assert "lr" not in series["train"] and series["val"]["mAP"] == [(5, 0.25)]
+    out = plot_learning_curves(tmp_path)
+    assert out.name == "learning_curves.png" and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_logs_is_a_clear_error(tmp_path):
+    with pytest.raises(DataError, match="no \\*.log.json files"):
+        read_log_json(tmp_path)
+    (tmp_path / "a.log.json").write_text('{"mode": "train"\n{"mode": "train", "step": 1}\n')
+    with pytest.raises(DataError, match=r"a.log.json:1: not a JSON object"):
+        read_log_json(tmp_path)
