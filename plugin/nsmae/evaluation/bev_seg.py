@@ -31,11 +31,12 @@ import torch
 from nsmae.errors import ConfigError, DataError
 from nsmae.evaluation.base import BaseMetric
 from nsmae.registry import METRICS
+from nsmae.structures import MAP_LAYERS
 
 __all__ = ["MAP_CLASSES", "BEVFUSION_THRESHOLDS", "bev_seg_counts", "summarize_bev_seg", "BEVSegMetric"]
 
 #: BEV map layers, in the package's channel order (CONVENTIONS.md).
-MAP_CLASSES = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
+MAP_CLASSES = MAP_LAYERS
 #: The probability thresholds BEVFusion sweeps.
 BEVFUSION_THRESHOLDS = (0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65)
 _EPS = 1e-7  # BEVFusion's IoU denominator epsilon

@@ -87,6 +87,7 @@ from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.evaluation.base import BaseMetric
 from nsmae.fileio import atomic_write_json
 from nsmae.registry import METRICS
+from nsmae.structures import CLASSES
 
 __all__ = [
     "DETECTION_NAMES",
@@ -101,10 +102,7 @@ __all__ = [
 ]
 
 #: The ten nuScenes detection classes, in the package's order (CONVENTIONS.md).
-DETECTION_NAMES = (
-    "car", "truck", "construction_vehicle", "bus", "trailer",
-    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
-)
+DETECTION_NAMES = CLASSES
 #: The devkit's attribute names; a box may also have the empty attribute "".
 ATTRIBUTE_NAMES = (
     "pedestrian.moving", "pedestrian.sitting_lying_down", "pedestrian.standing", "cycle.with_rider",
