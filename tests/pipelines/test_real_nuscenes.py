@@ -1,0 +1,108 @@
+"""Real data: the nuScenes keyframe of mmdetection3d's demo, converted to our info format in tmp_path, loaded
+and projected. Independent checks use the calibration straight from the source JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nsmae.datasets import MultiModalDataset, write_infos
+from nsmae.structures import CLASSES, MAP_LAYERS, NUSCENES_CAMERAS
+
+DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
+SRC = DATA / "n015-2018-07-24-11-22-45+0800.pkl.json"
+pytestmark = pytest.mark.skipif(not SRC.is_file(), reason="shared nuScenes demo sample not present")
+
+
+def nuscenes_demo_infos(src: Path = SRC) -> dict:
+    """Our info dict for the demo keyframe, from mmdetection3d's v1.1 info (read from its JSON dump).
+
+    mmdet3d's ``bbox_3d`` is ``(x, y, z, l, w, h, yaw)`` in the lidar frame with the GEOMETRIC centre (the
+    annotated ``num_lidar_pts`` are reproduced with z as the centre, not the bottom) and yaw counter-clockwise
+    from +x: our box as is. Label -1 (an ignored class) is dropped; attributes are not in the info ("").
+    """
+    d = json.loads(src.read_text())
+    names = {v: k for k, v in d["metainfo"]["categories"].items()}
+    s = d["data_list"][0]
+    cams = {}
+    for name in NUSCENES_CAMERAS:
+        c = s["images"][name]
+        cams[name] = {"path": c["img_path"], "width": 1600, "height": 900, "cam_intrinsic": c["cam2img"],
+                      "cam2lidar": np.linalg.inv(np.array(c["lidar2cam"], np.float64)).tolist(),
+                      "cam2ego": c["cam2ego"], "timestamp": c["timestamp"]}
+    inst = [i for i in s["instances"] if i["bbox_label_3d"] >= 0]
+    vel = np.array([i["velocity"] for i in inst], np.float64)
+    annos = {"gt_boxes": [i["bbox_3d"] for i in inst], "gt_velocity": vel,  # NaN -> null when written
+             "gt_names": [names[i["bbox_label_3d"]] for i in inst], "gt_attrs": [""] * len(inst),
+             "num_lidar_pts": [int(i["num_lidar_pts"]) for i in inst],
+             "instance_ids": [f"demo_{k}" for k in range(len(inst))]}
+    sample = {"sample_idx": 0, "token": s["token"], "scene_token": "n015-2018-07-24-11-22-45+0800", "frame_idx": 0,
+              "timestamp": s["timestamp"], "ego2global": s["ego2global"],
+              "lidar": {"path": s["lidar_points"]["lidar_path"], "num_features": 5,
+                        "lidar2ego": s["lidar_points"]["lidar2ego"]},
+              "sweeps": [], "cameras": cams, "annos": annos}
+    meta = {"version": "1.0", "dataset": "nuscenes", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
+            "point_features": ["x", "y", "z", "intensity", "ring"], "intensity_range": [0.0, 255.0],
+            "conventions": "nsmae 1.0", "cameras": list(NUSCENES_CAMERAS), "split": "val"}
+    return {"metainfo": meta, "data_list": [sample]}
+
+
+@pytest.fixture(scope="module")
+def item(tmp_path_factory):
+    info = tmp_path_factory.mktemp("nusc") / "infos_val.json"
+    write_infos(info, nuscenes_demo_infos())
+    pipeline = [dict(type="LoadPoints", use_dims=5, time_lag=False), dict(type="LoadMultiViewImages"),
+                dict(type="MakeDepthTargets", downsample=1, min_depth=1.0)]
+    ds = MultiModalDataset(DATA, info, pipeline=pipeline, test_mode=True)
+    coarse = MultiModalDataset(DATA, info, pipeline=pipeline[:2] + [dict(type="MakeDepthTargets", downsample=8,
+                                                                            min_depth=1.0)], test_mode=True)
+    return ds[0], coarse[0]
+
+
+def test_points_and_images_load(item):
+    r, _ = item
+    assert r["points"].shape == (34688, 5) and r["num_nonfinite_points"] == 0
+    assert r["img"].shape == (6, 900, 1600, 3) and r["img"].dtype == np.float32
+    assert set(np.unique(r["points"][:, 4]).astype(int)) == set(range(32))  # 32 rings
+    assert r["gt_bboxes_3d"].shape == (68, 9)  # 69 boxes, one of an ignored class
+
+
+def test_lidar_projects_into_every_camera_at_plausible_depths(item):
+    r, coarse = item
+    src = json.loads(SRC.read_text())["data_list"][0]["images"]
+    pts = r["points"][:, :3].astype(np.float64)
+    for n, name in enumerate(NUSCENES_CAMERAS):
+        l2c, k = np.array(src[name]["lidar2cam"]), np.array(src[name]["cam2img"])
+        cam = pts @ l2c[:3, :3].T + l2c[:3, 3]
+        z = cam[:, 2]
+        uv = (cam @ k.T)[:, :2] / z[:, None]
+        inside = (z > 1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < 1599.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < 899.5)
+        valid = r["depth_per_valid"][n]
+        d = r["depth_per_target"][n][valid]
+        # at full resolution nearly every projected point has a pixel of its own
+        assert 0.97 * inside.sum() <= valid.sum() <= inside.sum(), name
+        assert d.min() > 1.0 and d.max() < 110.0 and np.percentile(d, 95) < 80.0, name
+        # the target at each point's pixel is that point's depth or a nearer one
+        ui, vi = np.floor(uv[inside] + 0.5).astype(int).T
+        assert (r["depth_per_target"][n][vi, ui] <= z[inside] + 1e-3).all()
+        frac = coarse["depth_per_valid"][n].mean()  # 8 x 8 px cells
+        assert coarse["depth_per_target"].shape[1:] == (113, 200) and 0.05 < frac < 0.5, (name, frac)
+    assert r["depth_per_valid"][0].sum() > 2900  # SOURCE.md: 3067 points with depth > 1 m in CAM_FRONT
+
+
+def test_boxes_hold_their_annotated_points(item):
+    r, _ = item
+    pts = r["points"][:, :3].astype(np.float64)
+    boxes = r["gt_bboxes_3d"].astype(np.float64)
+    counts = []
+    for b in boxes:  # reference points-in-box, one box at a time
+        d = pts - b[:3]
+        c, s = np.cos(-b[6]), np.sin(-b[6])
+        lx, ly = c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]
+        counts.append(int(((np.abs(lx) <= b[3] / 2) & (np.abs(ly) <= b[4] / 2) & (np.abs(d[:, 2]) <= b[5] / 2)).sum()))
+    ann = r["gt_num_lidar_pts"]
+    # the devkit counted on the same sweep: geometric centre and ccw yaw reproduce its counts closely
+    assert np.abs(np.array(counts) - ann).sum() <= 0.05 * ann.sum()
