@@ -1,0 +1,41 @@
+# NS-MAE pre-training of the tiny BEVFusion-like embedding on the embedded synthetic
+# dataset (CPU size). The paper's recipe (SPEC.md sections 2-4) at small scale: 50 %
+# of 4x4 image patches and 90 % of the non-empty voxels masked; colour, perspective
+# depth and BEV depth rendered and supervised (p = 2, 1, 1).
+#
+# Loss weights: the paper's 1e4 / 1e-2 / 1e-2 make the colour term about 1e6 times the
+# depth terms at this scale, and colour alone is rendered best with all density in the
+# first bins: overfitting 2 samples with those weights, colour error fell 58x while the
+# perspective depth error ROSE (10.2 -> 12.6 m). With 1 / 0.1 / 0.1 all three fall
+# (21x, 14x, 15x in 150 steps). The paper-scale configs keep the paper's weights.
+_base_ = ["../_base_/models/bevfusion_tiny.py", "../_base_/default_runtime.py",
+          "../_base_/schedules/pretrain_50e.py"]
+
+bev_height_bins = int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2]))
+model = dict(
+    _delete_=True,
+    type="NSMAEPretrainer",
+    detector=model,
+    maskers=dict(
+        img=dict(type="ImagePatchMasker", patch_size=4, ratio=0.5),
+        voxel=dict(type="VoxelMasker", ratio=0.9),
+    ),
+    render_heads=dict(
+        per=dict(type="PerspectiveRenderHead", in_channels=camera_channels, hidden_channels=32, num_layers=1,
+                 dbound=dbound, out_channels=3, upsample=2),
+        bev=dict(type="BEVRenderHead", in_channels=64, hidden_channels=32, num_layers=1,
+                 point_cloud_range=point_cloud_range, num_height_bins=bev_height_bins),
+    ),
+    losses=dict(
+        color=dict(type="ReconstructionLoss", p=2, weight=1.0, modality="color", channel_dim=2),
+        depth_per=dict(type="ReconstructionLoss", p=1, weight=0.1, modality="depth_per"),
+        depth_bev=dict(type="ReconstructionLoss", p=1, weight=0.1, modality="depth_bev"),
+    ),
+)
+val_evaluator = dict(type="DepthMetric", views=["per", "bev"])
+train_cfg = dict(by_epoch=True, max_epochs=10, val_interval=1)
+optim_wrapper = dict(optimizer=dict(type="AdamW", lr=1e-3, weight_decay=0.01))
+param_scheduler = dict(type="OneCycleLR", max_lr=1e-3, pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
+checkpoint = dict(interval=1, max_keep_ckpts=2, save_best="per/AbsRel", rule="less")
+early_stopping = dict(monitor="per/AbsRel", rule="less", patience=5)
+log_config = dict(interval=10)
