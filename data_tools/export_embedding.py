@@ -1,0 +1,50 @@
+#!/usr/bin/env python
+"""Export the pre-trained embedding network of an NS-MAE checkpoint for fine-tuning.
+
+    python data_tools/export_embedding.py work_dirs/<pretrain>/latest.pth embedding.pth
+
+The output holds only the ``embedding.*`` weights, under the detector's own
+keys, so a fine-tune config loads it with ``load_from = 'embedding.pth'`` and
+the runner reports no missing embedding key (only the task heads start fresh).
+"""
+
+import argparse
+import sys
+
+import torch
+
+from nsmae.errors import NsmaeError
+from nsmae.fileio import atomic_open
+from nsmae.runner.checkpoint import extract_state_dict, load_checkpoint_file
+
+
+def export_embedding(ckpt_path: str, out_path: str) -> int:
+    ckpt = load_checkpoint_file(ckpt_path)
+    state = extract_state_dict(ckpt, ckpt_path)
+    emb = {k: v for k, v in state.items() if k.startswith("embedding.")}
+    if not emb:
+        raise NsmaeError(f"{ckpt_path} has no 'embedding.*' weights: is it an NSMAEPretrainer (or detector) "
+                         f"checkpoint? Its keys start with {sorted({k.split('.')[0] for k in state})[:8]}")
+    meta = dict(ckpt.get("meta") or {})
+    with atomic_open(out_path, "wb") as f:
+        torch.save({"state_dict": emb, "meta": {"source": str(ckpt_path), "epoch": meta.get("epoch"),
+                                                "iter": meta.get("iter")}}, f)
+    return len(emb)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", help="an NS-MAE pre-training checkpoint (e.g. work_dirs/<config>/latest.pth)")
+    p.add_argument("out", help="where to write the embedding weights (.pth)")
+    args = p.parse_args(argv)
+    try:
+        n = export_embedding(args.checkpoint, args.out)
+    except NsmaeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {n} embedding tensors to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

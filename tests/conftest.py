@@ -1,0 +1,33 @@
+"""Fixtures shared across test folders."""
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def synthetic_root(tmp_path_factory) -> Path:
+    """A tiny generated dataset (2 scenes x 2 keyframes, 2 cameras, no sweeps): train = scene 0, val = scene 1."""
+    from nsmae.datasets.synthetic import SyntheticConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("synthetic")
+    generate_dataset(root, SyntheticConfig(scenes=2, frames_per_scene=2, cameras=2, seed=0, val_scenes=1, sweeps=0),
+                     workers=1, progress=False)
+    return root
+
+
+@pytest.fixture
+def tiny_pretrain_cfg(synthetic_root):
+    """The tiny NS-MAE pre-train config pointed at the session's tiny dataset (single-process loading)."""
+    from nsmae.config import Config
+
+    cfg = Config.fromfile(str(REPO / "configs" / "nsmae" / "nsmae_bevfusion-tiny_pretrain_synthetic.py"))
+    cfg.merge_from_dict({
+        "train_dataloader.dataset.data_root": str(synthetic_root),
+        "val_dataloader.dataset.data_root": str(synthetic_root),
+        "train_dataloader.num_workers": 0,
+        "val_dataloader.num_workers": 0,
+    })
+    return cfg

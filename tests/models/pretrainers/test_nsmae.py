@@ -1,0 +1,141 @@
+"""NSMAEPretrainer end to end on generated data: targets, freezing, export, overfitting, bad configs."""
+
+import copy
+
+import pytest
+import torch
+
+from nsmae import register_all_modules
+from nsmae.errors import BuildError, ConfigError, DataError
+from nsmae.registry import DATASETS, FUNCTIONS, MODELS
+from nsmae.runner.checkpoint import load_weights
+
+register_all_modules()
+
+
+def _batch(cfg, pipeline_key="test_pipeline", n=2):
+    ds_cfg = copy.deepcopy(cfg.train_dataloader.dataset)
+    ds_cfg["pipeline"] = cfg[pipeline_key]
+    ds = DATASETS.build(ds_cfg)
+    return FUNCTIONS.get("multimodal_collate")([ds[i] for i in range(n)])
+
+
+def test_loss_terms_and_targets_never_touched(tiny_pretrain_cfg):
+    torch.manual_seed(0)
+    model = MODELS.build(tiny_pretrain_cfg.model)
+    batch = _batch(tiny_pretrain_cfg)
+    keep = {k: batch[k].clone() for k in ("img", "voxels", "voxel_coords", "depth_per_target", "depth_bev_target")}
+    out = model.loss(batch)
+    assert set(out) == {"loss_color", "color_err", "loss_depth_per", "depth_per_err", "loss_depth_bev",
+                        "depth_bev_err"}
+    for k in ("color", "depth_per", "depth_bev"):  # every term is alive: non-zero, and weight x error
+        assert out[f"loss_{k}"].item() > 0
+        w = model.losses[k].weight
+        assert out[f"loss_{k}"].item() == pytest.approx(w * out[f"{k}_err"].item(), rel=1e-5)
+    for k, v in keep.items():  # masking made copies; the batch (and the targets in it) is unchanged
+        assert torch.equal(batch[k], v), k
+    # The masker really masked: about half of the 4x4 patches of the encoder's input differ from the image.
+    masked = model.render(batch)["masked_img"]
+    diff = (masked != batch["img"]).any(dim=2).float()  # (B, N, H, W)
+    frac = diff.unfold(2, 4, 4).unfold(3, 4, 4).amax((-1, -2)).mean().item()
+    assert frac == pytest.approx(0.5, abs=0.02)
+    assert masked.untyped_storage().data_ptr() != batch["img"].untyped_storage().data_ptr()
+
+
+def test_freeze_really_freezes(tiny_pretrain_cfg):
+    cfg = copy.deepcopy(tiny_pretrain_cfg.model)
+    cfg["freeze"] = ["embedding.pts_middle_encoder"]
+    model = MODELS.build(cfg).train()
+    frozen = {n: p.detach().clone() for n, p in model.named_parameters() if n.startswith("embedding.pts_middle_encoder")}
+    assert frozen and all(not p.requires_grad for n, p in model.named_parameters() if n in frozen)
+    bn = [m for m in model.embedding.pts_middle_encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._NormBase)]
+    stats = [m.running_mean.clone() for m in bn]
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.1)  # weight decay would move them too
+    batch = _batch(tiny_pretrain_cfg)
+    loss = sum(v for k, v in model.loss(batch).items() if k.startswith("loss"))
+    loss.backward()
+    opt.step()
+    for n, p in model.named_parameters():
+        if n in frozen:
+            assert torch.equal(p, frozen[n]), n
+    assert all(not m.training for m in bn) and all(torch.equal(m.running_mean, s) for m, s in zip(bn, stats))
+    moved = [n for n, p in model.named_parameters() if n.startswith("embedding.img_backbone") and p.grad is not None]
+    assert moved  # the rest still trains
+    with pytest.raises(BuildError, match=r"freeze: no sub-module 'embedding.pts_middel_encoder'"):
+        MODELS.build({**cfg, "freeze": ["embedding.pts_middel_encoder"]})
+
+
+def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretrain_cfg):
+    model = MODELS.build(tiny_pretrain_cfg.model)
+    path = tmp_path / "embedding.pth"
+    model.export_embedding(path)
+
+    class Detector(torch.nn.Module):  # the detector layout: embedding + task heads
+        def __init__(self):
+            super().__init__()
+            self.embedding = MODELS.build(tiny_pretrain_cfg.model.detector.embedding)
+            self.head = torch.nn.Conv2d(64, 10, 1)
+
+    det = Detector()
+    report = load_weights(det, path)
+    assert [k for k in report["missing"] if k.startswith("embedding.")] == []
+    assert sorted(report["missing"]) == ["head.bias", "head.weight"] and not report["unexpected"]
+    for k, v in model.embedding.state_dict().items():
+        assert torch.equal(det.embedding.state_dict()[k], v), k
+
+
+def test_overfits_two_samples(tiny_pretrain_cfg):
+    """Colour error down 10x and both depth errors down 5x within 120 steps on 2 samples (CPU)."""
+    torch.manual_seed(0)
+    model = MODELS.build(tiny_pretrain_cfg.model).train()
+    batch = _batch(tiny_pretrain_cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
+    first = last = None
+    for _ in range(120):
+        out = model.loss(batch)
+        opt.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss")).backward()
+        opt.step()
+        last = {k: float(v) for k, v in out.items() if k.endswith("_err")}
+        first = first or last
+    assert first["color_err"] / last["color_err"] > 10, (first, last)
+    assert first["depth_per_err"] / last["depth_per_err"] > 5, (first, last)
+    assert first["depth_bev_err"] / last["depth_bev_err"] > 5, (first, last)
+
+
+def test_bad_configs_are_explained(tiny_pretrain_cfg):
+    cfg = copy.deepcopy(tiny_pretrain_cfg.model)
+    with pytest.raises(BuildError, match="detector must be a detector config dict with an 'embedding'"):
+        MODELS.build({**cfg, "detector": {"type": "BEVFusion"}})
+    with pytest.raises(BuildError, match=r"losses.depth_bev needs render_heads.bev"):
+        MODELS.build({**cfg, "render_heads": {"per": cfg["render_heads"]["per"]}})
+    with pytest.raises(BuildError, match=r"unknown key 'colour'"):
+        MODELS.build({**cfg, "losses": {"colour": cfg["losses"]["color"]}})
+    model = MODELS.build(cfg)
+    batch = _batch(tiny_pretrain_cfg)
+    del batch["depth_bev_target"]
+    with pytest.raises(DataError, match="add MakeDepthTargets"):
+        model.loss(batch)
+    assert issubclass(BuildError, Exception) and issubclass(ConfigError, Exception)
+
+
+def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cfg):
+    import subprocess
+    import sys
+
+    from nsmae.runner.checkpoint import atomic_torch_save
+
+    repo = __import__("pathlib").Path(__file__).resolve().parents[3]
+    model = MODELS.build(tiny_pretrain_cfg.model)
+    ckpt = tmp_path / "latest.pth"
+    atomic_torch_save({"state_dict": model.state_dict(), "meta": {"epoch": 3, "iter": 30}}, ckpt)
+    out = tmp_path / "emb.pth"
+    r = subprocess.run([sys.executable, str(repo / "data_tools" / "export_embedding.py"), str(ckpt), str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    sd = torch.load(out, weights_only=True)["state_dict"]
+    assert sorted(sd) == sorted(f"embedding.{k}" for k in model.embedding.state_dict())
+    atomic_torch_save({"state_dict": {"head.weight": torch.zeros(1)}}, tmp_path / "bad.pth")
+    r = subprocess.run([sys.executable, str(repo / "data_tools" / "export_embedding.py"), str(tmp_path / "bad.pth"),
+                        str(out)], capture_output=True, text=True)
+    assert r.returncode == 2 and "no 'embedding.*' weights" in r.stderr and "Traceback" not in r.stderr
