@@ -11,6 +11,10 @@
 _base_ = ["../_base_/models/bevfusion_tiny.py", "../_base_/default_runtime.py",
           "../_base_/schedules/pretrain_50e.py"]
 
+# Density through softplus, not the authors' ReLU: with ReLU the tiny model can start dead
+# (seen: with the image masked, every sigma logit was negative at initialisation, sigma = 0
+# on every ray and no gradient reached any parameter; the config test catches it).
+sigma_activation = "softplus"
 bev_height_bins = int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2]))
 model = dict(
     _delete_=True,
@@ -22,9 +26,10 @@ model = dict(
     ),
     render_heads=dict(
         per=dict(type="PerspectiveRenderHead", in_channels=camera_channels, hidden_channels=32, num_layers=1,
-                 dbound=dbound, out_channels=3, upsample=2),
+                 dbound=dbound, out_channels=3, upsample=2, sigma_activation=sigma_activation),
         bev=dict(type="BEVRenderHead", in_channels=64, hidden_channels=32, num_layers=1,
-                 point_cloud_range=point_cloud_range, num_height_bins=bev_height_bins),
+                 point_cloud_range=point_cloud_range, num_height_bins=bev_height_bins,
+                 sigma_activation=sigma_activation),
     ),
     losses=dict(
         color=dict(type="ReconstructionLoss", p=2, weight=1.0, modality="color", channel_dim=2),

@@ -1,0 +1,3 @@
+# Table 6, B1: masked inputs, perspective depth D^PER only.
+_base_ = ["../nsmae_bevfusion-tiny_pretrain_synthetic.py"]
+model = dict(render_heads=dict(bev=None), losses=dict(color=None, depth_bev=None))
