@@ -7,6 +7,14 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pytest_configure(config):
+    # One intra-op thread: the tests' tensors are small, and two OpenMP threads on a busy
+    # 2-core machine were measured 10-100x slower than one (spin-waiting on a taken core).
+    import torch
+
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def synthetic_root(tmp_path_factory) -> Path:
     """A tiny generated dataset (2 scenes x 2 keyframes, 2 cameras, no sweeps): train = scene 0, val = scene 1."""
