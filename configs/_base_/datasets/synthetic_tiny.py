@@ -9,34 +9,30 @@ render_stride = 4  # perspective targets at image_size / 4
 bev_stride = 8  # BEV cells per voxel: the sparse encoder's output stride
 img_norm = dict(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])
 
-train_pipeline = [
+# Steps shared by both pipelines (names with a leading underscore are not config keys).
+_load = [
     dict(type="LoadMultiViewImages"),
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
+]
+_targets = [
+    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="MakeDepthTargets", downsample=render_stride, min_depth=1.0, max_depth=60.0,
+         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=bev_stride),
+    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
+         max_voxels=40000),
+    dict(type="NormalizeImages", **img_norm),
+]
+train_pipeline = _load + [
     dict(type="ImageAug3D", final_dim=image_size, resize_lim=[0.48, 0.55], bot_pct_lim=[0.0, 0.0],
          rot_lim=[0.0, 0.0], rand_flip=True, is_train=True),
     dict(type="GlobalRotScaleTrans", rot_range=[-0.3925, 0.3925], scale_ratio_range=[0.95, 1.05]),
     dict(type="RandomFlip3D"),
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="MakeDepthTargets", downsample=render_stride, min_depth=1.0, max_depth=60.0,
-         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=bev_stride),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=40000),
-    dict(type="NormalizeImages", **img_norm),
-]
-test_pipeline = [
-    dict(type="LoadMultiViewImages"),
-    dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
+] + _targets
+test_pipeline = _load + [
     dict(type="ImageAug3D", final_dim=image_size, resize_lim=[0.5, 0.5], bot_pct_lim=[0.0, 0.0],
          rot_lim=[0.0, 0.0], rand_flip=False, is_train=False),
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="MakeDepthTargets", downsample=render_stride, min_depth=1.0, max_depth=60.0,
-         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=bev_stride),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=40000),
-    dict(type="NormalizeImages", **img_norm),
-]
+] + _targets
 train_dataloader = dict(
     batch_size=2,
     num_workers=2,
