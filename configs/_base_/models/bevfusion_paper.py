@@ -1,0 +1,61 @@
+# The paper's BEVFusion embedding network on nuScenes (NS-MAE appendix, "BEVFusion"; BEVFusion's
+# camera+lidar Swin-T / 0.075 m config): Swin-T on six 256 x 704 cameras + GeneralizedLSSFPN + LSS
+# (Cam2World) for e_I^PER and e_I^BEV, mean VFE + the SECOND-layout sparse encoder for e_L^BEV, ConvFuser.
+# Only `embedding` is built and pre-trained by NS-MAE; the task heads come with the detectors.
+#
+# Shared geometry, set once here and referenced below (and by the dataset / pre-train configs):
+point_cloud_range = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]  # x, y in [-54, 54] m, z in [-5, 3] m
+voxel_size = [0.075, 0.075, 0.2]  # 1440 x 1440 x 40 voxels
+image_size = [256, 704]  # (H, W) after ImageAug3D (nuScenes 1600 x 900 resized by 0.48, cropped)
+dbound = [1.0, 60.0, 0.5]  # 118 depth bins of 0.5 m (bin i covers [1 + 0.5 i, 1.5 + 0.5 i) m)
+image_stride = 8  # the neck's first (finest) map, the one LSS lifts: 32 x 88
+bev_stride = 8  # lidar voxels per BEV cell: the sparse encoder's output stride in x and y
+lss_downsample = 2  # LSS splats on cells of bev_stride / lss_downsample voxels (0.3 m), then downsamples
+
+camera_channels = 80  # C of e_I^PER and of e_I^BEV (one height slice: zbound is a single 20 m cell)
+lidar_channels = 128  # conv_out channels of the sparse encoder
+lidar_bev_channels = lidar_channels * 2  # e_L^BEV: z 41 -> 21 -> 11 -> 5 -> 2 slices folded into channels = 256
+sparse_shape = [  # (Z + 1, Y, X): BEVFusion pads z to 41 so that z ends at 2 slices (41 -> 21 -> 11 -> 5 -> 2)
+    int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2])) + 1,
+    int(round((point_cloud_range[4] - point_cloud_range[1]) / voxel_size[1])),
+    int(round((point_cloud_range[3] - point_cloud_range[0]) / voxel_size[0])),
+]
+embedding = dict(
+    type="EmbeddingNetwork",
+    img_backbone=dict(
+        type="SwinTransformer",  # Swin-T: 96 channels, depths 2-2-6-2, window 7; stages 1-3 (192, 384, 768)
+        embed_dims=96,
+        depths=[2, 2, 6, 2],
+        num_heads=[3, 6, 12, 24],
+        window_size=7,
+        mlp_ratio=4.0,
+        drop_path_rate=0.2,
+        out_indices=[1, 2, 3],
+    ),
+    img_neck=dict(type="GeneralizedLSSFPN", in_channels=[192, 384, 768], out_channels=256, num_outs=3),
+    view_transform=dict(
+        type="LSSTransform",
+        in_channels=256,
+        out_channels=camera_channels,
+        image_size=image_size,
+        feature_size=[image_size[0] // image_stride, image_size[1] // image_stride],
+        xbound=[point_cloud_range[0], point_cloud_range[3], voxel_size[0] * bev_stride / lss_downsample],
+        ybound=[point_cloud_range[1], point_cloud_range[4], voxel_size[1] * bev_stride / lss_downsample],
+        zbound=[-10.0, 10.0, 20.0],
+        dbound=dbound,
+        downsample=lss_downsample,
+    ),
+    pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=5),  # x, y, z, intensity, time lag
+    pts_middle_encoder=dict(
+        type="SparseEncoder",
+        in_channels=5,
+        sparse_shape=sparse_shape,
+        base_channels=16,
+        output_channels=lidar_channels,
+        encoder_channels=[[16, 16, 32], [32, 32, 64], [64, 64, 128], [128, 128]],
+        encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [0, 1, 1]], [0, 0]],
+        block_type="basicblock",
+    ),
+    fuser=dict(type="ConvFuser", in_channels=[camera_channels, lidar_bev_channels], out_channels=256),
+)
+model = dict(type="BEVFusion", embedding=embedding)
