@@ -42,8 +42,11 @@ model = dict(
 # defined there; its L1 error is logged every step as depth_bev_err.
 val_evaluator = dict(type="DepthMetric", views=["per"])
 train_cfg = dict(by_epoch=True, max_epochs=10, val_interval=1)
-optim_wrapper = dict(optimizer=dict(type="AdamW", lr=1e-3, weight_decay=0.01))
-param_scheduler = dict(type="OneCycleLR", max_lr=1e-3, pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
+# lr 3e-3 rather than 1e-3: at 1e-3 the colour term had not left its grey-image plateau after 20
+# epochs of the demo (colour error 0.09, flat grey renders); at 3e-3 it reached 0.035 and the
+# renders show sky, road and buildings (perspective RMSE 3.4 m vs 3.9 m).
+optim_wrapper = dict(optimizer=dict(type="AdamW", lr=3e-3, weight_decay=0.01))
+param_scheduler = dict(type="OneCycleLR", max_lr=3e-3, pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
 # Selected on RMSE: early in training AbsRel is dominated by the few near pixels and can rise
 # while the depth error in metres falls (seen here: epoch 1 -> 6, AbsRel 0.74 -> 1.90, RMSE 9.9 -> 7.5 m).
 checkpoint = dict(interval=1, max_keep_ckpts=2, save_best="per/RMSE", rule="less")
