@@ -273,13 +273,15 @@ def test_custom_encoder_through_custom_imports_composes(tiny, batch, tmp_path):
     assert grad is not None and grad.abs().sum() > 0  # the gradient reaches the user's weights through LSS
 
 
-def test_bev_grid_mismatch_names_both_shapes(tiny, batch):
+def test_bev_grid_mismatch_names_both_shapes(tiny):
     vt = copy.deepcopy(tiny.model.embedding.view_transform)
     vt["xbound"] = [-32.0, 32.0, 4.0]  # 16 cells along x, the lidar grid has 32
-    model = _build(_parts(tiny, *ALL_PARTS[:-1], view_transform=vt))
-    with torch.no_grad(), pytest.raises(ConfigError, match=r"camera BEV map is \(32, 16\) \(Y, X\) but the lidar "
-                                                          r"BEV map is \(32, 32\)"):
-        model(batch)
+    # Caught when the model is built, before any data is loaded...
+    with pytest.raises(BuildError, match=r"camera BEV map is \(32, 16\) \(Y, X\) but the lidar BEV map is \(32, 32\)"):
+        _build(_parts(tiny, *ALL_PARTS[:-1], view_transform=vt))
+    # ... and (same check) at forward, for custom parts that do not state their grid.
+    with pytest.raises(ConfigError, match=r"camera BEV map is \(32, 32\) \(Y, X\) but the lidar BEV map is \(32, 16\)"):
+        EmbeddingNetwork._check_grids((32, 32), (32, 16))
 
 
 def test_missing_parts_are_named(tiny):

@@ -86,6 +86,20 @@ class EmbeddingNetwork(nn.Module):
         self.fuser = MODELS.build(fuser) if fuser else None
         self._vfe_takes_coords = self.pts_voxel_encoder is not None and "voxel_coords" in inspect.signature(
             self.pts_voxel_encoder.forward).parameters
+        # Fail at build time where both branches state their grids (custom parts are checked at forward).
+        cam_grid = getattr(self.view_transform, "bev_size", None)
+        lidar_grid = getattr(self.pts_middle_encoder, "output_shape", None)
+        if cam_grid is not None and lidar_grid is not None:
+            self._check_grids(tuple(cam_grid)[-2:], tuple(lidar_grid)[-2:])
+
+    @staticmethod
+    def _check_grids(cam_grid: tuple, lidar_grid: tuple) -> None:
+        if tuple(cam_grid) != tuple(lidar_grid):
+            raise ConfigError(
+                f"EmbeddingNetwork: the camera BEV map is {tuple(cam_grid)} (Y, X) but the lidar BEV map "
+                f"is {tuple(lidar_grid)}; make view_transform's xbound/ybound/downsample and the lidar "
+                f"grid (point_cloud_range / voxel_size / encoder stride) give the same BEV grid"
+            )
 
     @property
     def has_camera(self) -> bool:
@@ -138,12 +152,8 @@ class EmbeddingNetwork(nn.Module):
             e_lidar = self.pts_middle_encoder(feats, voxel_coords, n_samples)  # (B, C_L, Y, X)
             out["e_lidar_bev"] = e_lidar
             bevs.append(e_lidar)
-        if len(bevs) == 2 and bevs[0].shape[-2:] != bevs[1].shape[-2:]:
-            raise ConfigError(
-                f"EmbeddingNetwork: the camera BEV map is {tuple(bevs[0].shape[-2:])} (Y, X) but the lidar BEV map "
-                f"is {tuple(bevs[1].shape[-2:])}; make view_transform's xbound/ybound/downsample and the lidar "
-                f"grid (point_cloud_range / voxel_size / encoder stride) give the same BEV grid"
-            )
+        if len(bevs) == 2:
+            self._check_grids(tuple(bevs[0].shape[-2:]), tuple(bevs[1].shape[-2:]))
         if self.fuser is not None:
             out["bev"] = self.fuser(bevs)
         else:
