@@ -180,6 +180,14 @@ def test_channels_last_frustum_gives_the_same_render(subsample):
     b = head(emb_cl, generator=torch.Generator().manual_seed(0))
     for key in ("sigma", "radiance", "depth", "rendered", "weights", "acc"):
         torch.testing.assert_close(a[key], b[key], msg=key)
+    # The same gradients through both layouts (the channels-last path picks rays with index_select).
+    e1 = emb.clone().requires_grad_(True)
+    e2 = emb.clone().requires_grad_(True)
+    g1 = head(e1, generator=torch.Generator().manual_seed(0))
+    g2 = head(_channels_last(e2), generator=torch.Generator().manual_seed(0))
+    (g1["depth"].sum() + g1["rendered"].sum()).backward()
+    (g2["depth"].sum() + g2["rendered"].sum()).backward()
+    torch.testing.assert_close(e1.grad, e2.grad)
 
 
 def test_hand_set_density_check_holds_for_the_lss_layout():

@@ -148,7 +148,11 @@ class PerspectiveRenderHead(BaseRenderHead):
             # convs are linear maps over the innermost dim, applied without copying the volume.
             x = embedding.permute(0, 1, 3, 4, 5, 2).reshape(batch * cams, bins, height * width, chans)
             if pick_early:  # pointwise layers commute with picking pixels: pick first
-                x = x.gather(2, flat_index.view(batch * cams, 1, -1, 1).expand(-1, bins, -1, chans))
+                # index_select keeps only the indices for backward; gather would keep the whole
+                # frustum volume alive (about 0.64 GB at the paper's size).
+                rows = torch.arange(batch * cams * bins, device=x.device).view(batch * cams, bins, 1) * (
+                    height * width) + ray_index.reshape(batch * cams, 1, -1)  # (B*N, D, R)
+                x = x.reshape(-1, chans).index_select(0, rows.reshape(-1)).view(batch * cams, bins, -1, chans)
             for layer in self.layers:
                 x = F.linear(x, layer.weight.flatten(1), layer.bias) if isinstance(layer, nn.Conv3d) else layer(x)
             sigma_logits = F.linear(x, self.sigma_layer.weight.flatten(1), self.sigma_layer.bias)  # (B*N, D, P, 1)
