@@ -37,10 +37,10 @@ model = dict(
         depth_bev=dict(type="ReconstructionLoss", p=1, weight=0.1, modality="depth_bev"),
     ),
 )
-# Perspective depth of the rendered views (AbsRel, RMSE, delta1 over pixels with lidar). BEV depth is
-# measured from z_max and legitimately 0 where the top voxel layer is occupied, so AbsRel is not
-# defined there; its L1 error is logged every step as depth_bev_err.
-val_evaluator = dict(type="DepthMetric", views=["per"])
+# Rendered depth vs lidar (AbsRel, RMSE, delta1 over pixels / columns with a target). BEV depth is
+# measured from z_max and legitimately 0 where the top voxel layer is occupied: those columns count
+# in bev/RMSE only.
+val_evaluator = dict(type="DepthMetric", views=["per", "bev"], zero_target_views=["bev"])
 train_cfg = dict(by_epoch=True, max_epochs=10, val_interval=1)
 # lr 3e-3 rather than 1e-3: at 1e-3 the colour term had not left its grey-image plateau after 20
 # epochs of the demo (colour error 0.09, flat grey renders); at 3e-3 it reached 0.035 and the

@@ -9,7 +9,6 @@ model = dict(
     render_heads=dict(per=None, bev=dict(in_channels=64)),
     losses=dict(color=None, depth_per=None),
 )
-# No perspective render to score: the BEV depth error is logged every step (depth_bev_err).
-val_evaluator = None
-checkpoint = dict(save_best=None)
-early_stopping = None
+val_evaluator = dict(views=["bev"])
+checkpoint = dict(save_best="bev/RMSE")
+early_stopping = dict(monitor="bev/RMSE")

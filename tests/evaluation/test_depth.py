@@ -67,3 +67,18 @@ def test_metric_missing_keys_and_empty():
         metric.process({"depth_per_target": torch.ones(1, 2)}, [{}])
     metric.process({"depth_per_target": torch.zeros(1, 2)}, [{"depth_per": torch.ones(2)}])
     assert math.isnan(metric.evaluate()["per/AbsRel"])
+
+
+def test_bev_zero_targets_count_in_rmse_not_in_relative_metrics():
+    # Column 0: top voxel layer occupied (target 0, valid); column 1: target 2 m; column 2: no target.
+    pred = torch.tensor([[0.5, 2.4, 9.0]])
+    target = torch.tensor([[0.0, 2.0, 0.0]])
+    valid = torch.tensor([[True, True, False]])
+    m = DepthMetric(views=("bev",))
+    m.process({"depth_bev_target": target, "depth_bev_valid": valid}, [{"depth_bev": pred[0]}])
+    out = m.evaluate()
+    assert out["bev/RMSE"] == pytest.approx(math.sqrt((0.5**2 + 0.4**2) / 2))  # both valid columns
+    assert out["bev/AbsRel"] == pytest.approx(0.4 / 2.0)  # only the 2 m column
+    assert out["bev/delta1"] == pytest.approx(1.0)  # 2.4 / 2 = 1.2 < 1.25
+    with pytest.raises(DataError, match="set zero_target_views"):
+        depth_error_sums(pred, target, valid)
