@@ -16,23 +16,14 @@ from torch import Tensor, nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.backbones.frozen import FreezeMixin
+from nsmae.models.norm import build_norm
 from nsmae.registry import MODELS
 
 __all__ = ["SECOND", "make_norm2d"]
 
-_DEFAULT_NORM = {"type": "BN", "eps": 1e-3, "momentum": 0.01}
-
-
 def make_norm2d(norm_cfg: Mapping | None, channels: int, who: str) -> nn.BatchNorm2d:
     """BatchNorm2d from ``dict(type='BN' | 'BN2d', eps=..., momentum=...)`` (mmdet3d's BEV default when None)."""
-    cfg = dict(_DEFAULT_NORM if norm_cfg is None else norm_cfg)
-    kind = cfg.pop("type", "BN")
-    if kind not in ("BN", "BN2d"):
-        raise ConfigError(f"{who}: norm_cfg type must be 'BN' (BatchNorm2d), got {kind!r}")
-    unknown = set(cfg) - {"eps", "momentum"}
-    if unknown:
-        raise ConfigError(f"{who}: norm_cfg accepts type, eps and momentum, got also {sorted(unknown)}")
-    return nn.BatchNorm2d(channels, **cfg)
+    return build_norm(norm_cfg, channels, who, dims=2)
 
 
 @MODELS.register_module()

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.backbones.frozen import FreezeMixin
+from nsmae.models.norm import build_norm
 from nsmae.ops.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, conv_output_shape
 from nsmae.ops.sparse.indices import to_triple
 from nsmae.registry import MODELS
@@ -46,18 +47,8 @@ from nsmae.registry import MODELS
 __all__ = ["SparseConvModule", "SparseBasicBlock", "SparseEncoder"]
 
 _CONV_TYPES = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d, "SparseInverseConv3d": SparseInverseConv3d}
-_DEFAULT_NORM = {"type": "BN1d", "eps": 1e-3, "momentum": 0.01}
-
-
 def _make_norm(norm_cfg: Mapping | None, channels: int, who: str) -> nn.Module:
-    cfg = dict(_DEFAULT_NORM if norm_cfg is None else norm_cfg)
-    kind = cfg.pop("type", "BN1d")
-    if kind not in ("BN1d", "BN"):
-        raise ConfigError(f"{who}: norm_cfg type must be 'BN1d' (BatchNorm1d on the active sites), got {kind!r}")
-    unknown = set(cfg) - {"eps", "momentum"}
-    if unknown:
-        raise ConfigError(f"{who}: norm_cfg accepts type, eps and momentum, got also {sorted(unknown)}")
-    return nn.BatchNorm1d(channels, **cfg)
+    return build_norm(norm_cfg, channels, who, dims=1)
 
 
 def _make_act(activation: str, who: str) -> nn.Module:
