@@ -1,0 +1,68 @@
+"""BEVSegHead: the resampling lands each output cell on the right place of the input map, the focal loss is
+torchvision's definition (checked against a float64 formula), and bad ground truth is refused."""
+
+import math
+
+import pytest
+import torch
+
+from nsmae.errors import DataError
+from nsmae.models.heads.bev_seg_head import BEVSegHead, sigmoid_focal_loss
+
+
+def test_resampling_of_a_linear_ramp_gives_the_metric_cell_centres():
+    # Input map over [-32, 32] m at 2 m cells holding each cell centre's x (channel 0) and y (channel 1):
+    # bilinear sampling of a linear function is exact, so output cell (j, i) must read its own centre.
+    head = BEVSegHead(2, input_range=[-32, -32, 32, 32], output_range=[-20, -10, 20, 30], resolution=0.5)
+    assert head.grid_size == (80, 80)
+    c = -31 + 2 * torch.arange(32, dtype=torch.float32)
+    ramp = torch.stack([c.view(1, 32).expand(32, 32), c.view(32, 1).expand(32, 32)])[None]
+    sampled = torch.nn.functional.grid_sample(ramp, head.sample_grid[None], align_corners=False)
+    xs = -20 + 0.25 + 0.5 * torch.arange(80)
+    ys = -10 + 0.25 + 0.5 * torch.arange(80)
+    assert torch.allclose(sampled[0, 0], xs.view(1, 80).expand(80, 80), atol=1e-4)  # columns along x
+    assert torch.allclose(sampled[0, 1], ys.view(80, 1).expand(80, 80), atol=1e-4)  # rows along y
+
+
+def test_cells_outside_the_input_get_no_evidence():
+    head = BEVSegHead(1, input_range=[-10, -10, 10, 10], output_range=[-20, -20, 20, 20], resolution=1.0)
+    sampled = torch.nn.functional.grid_sample(torch.ones(1, 1, 10, 10), head.sample_grid[None], align_corners=False)
+    assert sampled[0, 0, 0, 0] == 0 and sampled[0, 0, 20, 20] == 1
+
+
+def test_focal_loss_matches_the_published_formula():
+    torch.manual_seed(0)
+    x = torch.randn(200, dtype=torch.float64) * 3
+    t = (torch.rand(200) > 0.6).double()
+    got = sigmoid_focal_loss(x, t, alpha=0.25, gamma=2.0)
+    ref = []
+    for xi, ti in zip(x.tolist(), t.tolist()):
+        p = 1 / (1 + math.exp(-xi))
+        pt, at = (p, 0.25) if ti == 1 else (1 - p, 0.75)
+        ref.append(-at * (1 - pt) ** 2 * math.log(pt))
+    assert torch.allclose(got, torch.tensor(ref, dtype=torch.float64), rtol=1e-10, atol=1e-12)
+
+
+def test_loss_terms_per_layer_and_valid_mask():
+    torch.manual_seed(0)
+    head = BEVSegHead(8, input_range=[-8, -8, 8, 8], output_range=[-8, -8, 8, 8], resolution=1.0, loss="bce")
+    logits = head(torch.randn(2, 8, 4, 4))
+    assert logits.shape == (2, 6, 16, 16)
+    gt = (torch.rand(2, 6, 16, 16) > 0.5).float()
+    valid = torch.zeros(2, 16, 16)
+    valid[:, :8] = 1
+    losses = head.loss(logits, gt, valid)
+    assert sorted(losses) == sorted(f"loss_seg_{n}" for n in head.classes)
+    ref = torch.nn.functional.binary_cross_entropy_with_logits(logits[:, 2, :8], gt[:, 2, :8])
+    assert torch.allclose(losses["loss_seg_walkway"], ref, atol=1e-6)
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in head.parameters())
+    probs = head.predict(logits)
+    assert probs.min() >= 0 and probs.max() <= 1
+
+
+def test_gt_on_another_grid_is_refused_with_the_fix():
+    head = BEVSegHead(4, input_range=[-8, -8, 8, 8], output_range=[-8, -8, 8, 8], resolution=1.0)
+    logits = head(torch.randn(1, 4, 4, 4))
+    with pytest.raises(DataError, match="LoadMapMasks"):
+        head.loss(logits, torch.zeros(1, 6, 32, 32))
