@@ -1,10 +1,12 @@
 """Every nn.Module of nsmae, one folder per role; importing this registers them all in MODELS."""
 
-from nsmae.models import (  # noqa: F401  # noqa: F401  (composed from the parts above)
+from nsmae.models import (  # noqa: F401
     backbones,
+    detectors,
     embedding,
     encoders,
     fusers,
+    heads,
     lidar,
     losses,
     maskers,

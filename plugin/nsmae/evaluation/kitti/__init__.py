@@ -73,6 +73,7 @@ __all__ = [
     "evaluate_kitti",
     "format_table",
     "kitti_to_nsmae_boxes",
+    "lidar_boxes_to_kitti_anno",
     "main",
     "nsmae_to_kitti_boxes",
     "read_kitti_label",
@@ -313,6 +314,75 @@ def nsmae_to_kitti_boxes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     big_x, big_y, big_z, dx, dy, dz, yaw = (boxes[:, i] for i in range(7))
     location = np.stack([-big_y, dz / 2 - big_z, big_x], axis=1)
     return location, np.stack([dz, dy, dx], axis=1), _wrap(-yaw - np.pi / 2)
+
+
+def _box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners of (N, >=7) nsmae boxes (geometric centre, yaw about +z)."""
+    signs = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+    local = signs[None] * boxes[:, None, 3:6]
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    x = local[..., 0] * c - local[..., 1] * s
+    y = local[..., 0] * s + local[..., 1] * c
+    return np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
+
+
+def lidar_boxes_to_kitti_anno(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    labels: np.ndarray,
+    classes: Sequence[str],
+    lidar2cam: np.ndarray,
+    cam_intrinsic: np.ndarray,
+    image_shape: Sequence[int] | None = None,
+) -> dict[str, np.ndarray]:
+    """Predicted lidar-frame boxes -> a KITTI prediction annotation (the :func:`read_kitti_label` layout).
+
+    Args:
+        boxes: (K, >=7) lidar-frame boxes; scores (K,); labels (K,) into ``classes`` (KITTI names).
+        lidar2cam: 4x4 lidar -> rectified camera frame (``R0_rect @ Tr_velo_to_cam``).
+        cam_intrinsic: 4x4 (or 3x4) projection of that camera frame into the image (KITTI's ``P2``).
+        image_shape: (H, W) of the image; the 2D boxes are clipped to it and boxes whose projection
+            misses the image are dropped (as mmdetection3d's ``convert_valid_bboxes``). None: no clipping.
+    Returns:
+        ``name``, ``bbox`` (K', 4) from the projected corners (corners behind the camera ignored),
+        bottom-centre ``location``, ``dimensions`` (h, w, l), ``rotation_y``, ``alpha`` =
+        ``rotation_y - atan2(x, z)``, ``score``, ``truncated`` / ``occluded`` 0. Boxes whose centre is
+        not in front of the camera are dropped.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, np.asarray(boxes).shape[-1] if np.asarray(boxes).size else 7)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    labels = np.asarray(labels, np.int64).reshape(-1)
+    t = np.asarray(lidar2cam, np.float64)
+    p = np.eye(4)
+    k = np.asarray(cam_intrinsic, np.float64)
+    p[: k.shape[0], : k.shape[1]] = k
+    if len(boxes) and (labels.min() < 0 or labels.max() >= len(classes)):
+        raise DataError(f"lidar_boxes_to_kitti_anno: labels {sorted(set(labels.tolist()))} out of range for "
+                        f"classes {list(classes)}")
+    centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
+    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1) @ t[:3, :3].T
+    rel = np.stack([centre[:, 2], -centre[:, 0], -centre[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 5],
+                    np.arctan2(-heading[:, 0], heading[:, 2])], axis=1)
+    location, dimensions, rotation_y = nsmae_to_kitti_boxes(rel)
+    corners = _box_corners(boxes) @ (p @ t)[:3, :3].T + (p @ t)[:3, 3]  # (K, 8, 3) homogeneous pixels
+    front = corners[..., 2] > 1e-3
+    u = np.where(front, corners[..., 0] / np.where(front, corners[..., 2], 1.0), np.nan)
+    v = np.where(front, corners[..., 1] / np.where(front, corners[..., 2], 1.0), np.nan)
+    with np.errstate(invalid="ignore"):
+        bbox = np.stack([np.nanmin(u, 1), np.nanmin(v, 1), np.nanmax(u, 1), np.nanmax(v, 1)], axis=1) \
+            if len(boxes) else np.zeros((0, 4))
+    keep = (centre[:, 2] > 0) & front.any(axis=1)
+    if image_shape is not None and len(boxes):
+        h, w = float(image_shape[0]), float(image_shape[1])
+        keep &= (bbox[:, 0] < w) & (bbox[:, 1] < h) & (bbox[:, 2] > 0) & (bbox[:, 3] > 0)
+        bbox = np.stack([np.clip(bbox[:, 0], 0, w), np.clip(bbox[:, 1], 0, h), np.clip(bbox[:, 2], 0, w),
+                         np.clip(bbox[:, 3], 0, h)], axis=1)
+    alpha = _wrap(rotation_y - np.arctan2(location[:, 0], location[:, 2]))
+    names = np.array([classes[i] for i in labels[keep]], dtype=str) if keep.any() else np.zeros(0, dtype=str)
+    n = int(keep.sum())
+    return {"name": names, "truncated": np.zeros(n), "occluded": np.zeros(n, np.int64), "alpha": alpha[keep],
+            "bbox": bbox[keep].reshape(n, 4), "dimensions": dimensions[keep].reshape(n, 3),
+            "location": location[keep].reshape(n, 3), "rotation_y": rotation_y[keep], "score": scores[keep]}
 
 
 # ------------------------------------------------------------------------------------ overlaps

@@ -633,7 +633,8 @@ class NuScenesMetric(BaseMetric):
     * ``batch['gt_nusc_boxes']``: B lists of GT box dicts in the ground-truth
       form of :func:`evaluate_nuscenes` (global frame, with ``num_pts``);
     * ``predictions[i]``: the list of submission box dicts of sample i (global
-      frame, with ``sample_token``, ``detection_score``...).
+      frame, with ``sample_token``, ``detection_score``...), or a detector's
+      per-sample dict holding that list under ``pred_key``.
 
     A sample seen twice (DDP samplers pad the last batch with repeats) is
     counted once. ``compute_metrics`` returns :func:`flatten_nuscenes_metrics`.
@@ -641,11 +642,13 @@ class NuScenesMetric(BaseMetric):
     Args:
         config: keys of :data:`DETECTION_CVPR_2019` to override (None: the official config).
         prefix: prefix of every returned name.
+        pred_key: the key of the box list in dict predictions.
     """
 
-    def __init__(self, config: dict | None = None, prefix: str | None = None):
+    def __init__(self, config: dict | None = None, prefix: str | None = None, pred_key: str = "nusc_boxes"):
         super().__init__(prefix=prefix)
         self.config = _resolve_config(config)
+        self.pred_key = pred_key
 
     def process(self, batch: dict, predictions: list) -> None:
         for key in ("sample_token", "ego_translation", "gt_nusc_boxes"):
@@ -655,7 +658,13 @@ class NuScenesMetric(BaseMetric):
         if not len(tokens) == len(egos) == len(gts) == len(predictions):
             raise DataError(f"NuScenesMetric: batch sizes differ: {len(tokens)} sample_token, {len(egos)} "
                             f"ego_translation, {len(gts)} gt_nusc_boxes, {len(predictions)} predictions")
-        for token, ego, gt_boxes, pred_boxes in zip(tokens, egos, gts, predictions):
+        for i, (token, ego, gt_boxes, pred_boxes) in enumerate(zip(tokens, egos, gts, predictions)):
+            if isinstance(pred_boxes, Mapping):  # a detector's per-sample dict
+                if self.pred_key not in pred_boxes:
+                    raise DataError(f"NuScenesMetric: prediction {i} (sample {token}) has no {self.pred_key!r} "
+                                    f"(it has {sorted(pred_boxes)}); does the detector emit nuScenes boxes "
+                                    f"(box_formats) and does the batch carry lidar2ego / ego2global?")
+                pred_boxes = pred_boxes[self.pred_key]
             self.results.append({"sample_token": token, "ego_translation": ego,
                                  "gt": list(gt_boxes), "pred": list(pred_boxes)})
 
