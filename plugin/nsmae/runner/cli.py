@@ -95,14 +95,18 @@ def _test(argv) -> None:
     p = argparse.ArgumentParser(prog="test.py", description="Evaluate a checkpoint on the config's test/val split.")
     p.add_argument("config", help="config file (.py)")
     p.add_argument("checkpoint", help="checkpoint (.pth) to evaluate")
-    p.add_argument("--out", help="write metrics and predictions to this JSON file")
+    p.add_argument("--out", help="write metrics and predictions to this JSON file (plus, beside it, the nuScenes "
+                                 "submission <stem>_nusc.json and/or KITTI labels <stem>_kitti/)")
+    p.add_argument("--show-dir", help="write one PNG per sample with predicted and GT boxes on cameras and BEV")
+    p.add_argument("--show-score-thr", type=float, default=0.3, help="score threshold of the drawn predictions")
     _common_args(p)
     args = p.parse_args(argv)
 
     from nsmae.runner import Runner
 
     cfg = _load_cfg(args)
-    Runner(cfg, launcher=args.launcher).test(args.checkpoint, out=args.out)
+    Runner(cfg, launcher=args.launcher).test(args.checkpoint, out=args.out, show_dir=args.show_dir,
+                                             show_score_thr=args.show_score_thr)
 
 
 def train_main(argv: list[str] | None = None) -> None:

@@ -40,6 +40,7 @@ from nsmae.runner.data import ResumableDistributedSampler, batches_per_epoch, bu
 from nsmae.runner.hooks import Hook
 from nsmae.runner.logger import RunLogger
 from nsmae.runner.optim import build_optimizer, build_scheduler
+from nsmae.structures import CLASSES
 
 _LESS_IS_BETTER = re.compile(r"(loss|err|rmse|absrel|mae|mse|ate|ase|aoe|ave|aae)", re.IGNORECASE)
 
@@ -511,8 +512,12 @@ class Runner:
 
     # ------------------------------------------------------------- evaluate
     @torch.no_grad()
-    def evaluate(self, loader, evaluators: list, collect: bool = False) -> tuple[dict[str, float], list]:
-        """Run ``predict`` over ``loader``; gather metric results over ranks; returns (metrics, predictions)."""
+    def evaluate(self, loader, evaluators: list, collect: bool = False,
+                 on_batch=None) -> tuple[dict[str, float], list]:
+        """Run ``predict`` over ``loader``; gather metric results over ranks; returns (metrics, predictions).
+
+        ``on_batch(batch, predictions)``, when given, is called after every batch (e.g. to draw it).
+        """
         self.model.eval()
         for m in evaluators:
             m.reset()
@@ -527,8 +532,10 @@ class Runner:
                                   f"got {type(preds).__name__}")
             for m in evaluators:
                 m.process(batch, preds)
+            if on_batch is not None:
+                on_batch(batch, preds)
             if collect:
-                predictions.extend(json_safe(preds))
+                predictions.extend(json_safe([_light_prediction(p, batch, i) for i, p in enumerate(preds)]))
         metrics: dict[str, float] = {}
         for m in evaluators:
             gathered = [r for part in dist.all_gather_object(m.results) for r in part]
@@ -601,8 +608,16 @@ class Runner:
                                  f"{self.early_stop_state['bad_evals']} evaluations")
 
     # ------------------------------------------------------------------ test
-    def test(self, checkpoint: str | os.PathLike, out: str | os.PathLike | None = None) -> dict[str, float]:
-        """Evaluate ``checkpoint`` on ``test_dataloader`` (or ``val_dataloader``); optionally write results."""
+    def test(self, checkpoint: str | os.PathLike, out: str | os.PathLike | None = None,
+             show_dir: str | os.PathLike | None = None, show_score_thr: float = 0.3) -> dict[str, float]:
+        """Evaluate ``checkpoint`` on ``test_dataloader`` (or ``val_dataloader``); optionally write results.
+
+        ``out`` (JSON) gets the metrics and the per-sample predictions (dense maps left out); beside it, in
+        the official formats, ``<stem>_nusc.json`` (the nuScenes submission) when the model emits nuScenes
+        boxes and ``<stem>_kitti/<sample>.txt`` (KITTI labels) when it emits KITTI annotations.
+        ``show_dir`` gets one PNG per sample with the predicted (score >= ``show_score_thr``) and GT boxes
+        on the cameras and in BEV.
+        """
         self.logger = RunLogger(None)
         seed_everything(self.seed, self.deterministic)
         self._setup_amp()
@@ -614,7 +629,23 @@ class Runner:
         ev_key = "test_evaluator" if self.cfg.get("test_evaluator") is not None else "val_evaluator"
         evaluators = self._build_evaluators(ev_key)
         loader = build_dataloader(self.cfg[key], train=False, seed=self.seed, path=key)
-        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None)
+        on_batch = None
+        if show_dir is not None:
+            from nsmae.visualization.detections import detection_record, save_detections
+
+            classes = getattr(self.model, "classes", None) or CLASSES
+            shown = [0]
+
+            def on_batch(batch, preds):
+                for i in range(len(preds)):
+                    if not isinstance(preds[i], dict) or "boxes_3d" not in preds[i]:
+                        continue
+                    rec = detection_record(batch, preds, i, classes, show_score_thr)
+                    save_detections(rec, Path(show_dir) / f"{_safe_name(rec['name'])}.png")
+                    shown[0] += 1
+        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None, on_batch=on_batch)
+        if show_dir is not None and dist.is_main_process():
+            print(f"{shown[0]} detection images written to {show_dir}")
         if dist.is_main_process():
             if metrics:
                 width = max(len(k) for k in metrics)
@@ -623,6 +654,7 @@ class Runner:
             if out is not None:
                 atomic_write_json(out, {"checkpoint": str(checkpoint), "metrics": metrics, "predictions": predictions})
                 print(f"results written to {out}")
+                _write_official_formats(Path(out), predictions)
         self.logger.close()
         return metrics
 
@@ -632,3 +664,46 @@ def _fmt_time(seconds: float) -> str:
     h, rem = divmod(seconds, 3600)
     m, s = divmod(rem, 60)
     return f"{h}:{m:02d}:{s:02d}"
+
+
+#: dense per-sample outputs left out of ``test.py --out`` (maps of thousands of values per sample)
+_DENSE_KEYS = ("masks_bev", "depth_per", "color_per", "depth_bev")
+
+
+def _light_prediction(pred, batch: dict, i: int):
+    """A prediction without its dense maps, tagged with its sample, for ``test.py --out``."""
+    if not isinstance(pred, dict):
+        return pred
+    light = {k: v for k, v in pred.items() if k not in _DENSE_KEYS}
+    for key in ("sample_token", "sample_idx"):
+        if key in batch and key not in light:
+            light[key] = batch[key][i]
+    return light
+
+
+def _safe_name(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name))[:120] or "sample"
+
+
+def _write_official_formats(out: Path, predictions: list) -> None:
+    """nuScenes submission JSON and KITTI label files beside ``out`` (when the predictions carry them)."""
+    dicts = [p for p in predictions if isinstance(p, dict)]
+    if any("nusc_boxes" in p for p in dicts):
+        results = {}
+        for p in dicts:
+            if "nusc_boxes" in p:
+                results[str(p.get("sample_token"))] = p["nusc_boxes"]
+        path = out.with_name(out.stem + "_nusc.json")
+        atomic_write_json(path, {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False,
+                                          "use_map": False, "use_external": False}, "results": results})
+        print(f"nuScenes submission ({len(results)} samples) written to {path}")
+    if any("kitti_anno" in p for p in dicts):
+        from nsmae.evaluation.kitti import write_kitti_label
+
+        folder = out.with_name(out.stem + "_kitti")
+        folder.mkdir(parents=True, exist_ok=True)
+        for p in dicts:
+            if "kitti_anno" in p:
+                write_kitti_label(folder / f"{_safe_name(p.get('sample_token', p.get('sample_idx')))}.txt",
+                                  p["kitti_anno"])
+        print(f"KITTI labels written to {folder}/")
