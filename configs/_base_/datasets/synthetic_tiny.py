@@ -13,6 +13,8 @@ img_norm = dict(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])
 _load = [
     dict(type="LoadMultiViewImages"),
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
+    dict(type="LoadMapMasks", bev_range=[point_cloud_range[0], point_cloud_range[1], point_cloud_range[3],
+                                         point_cloud_range[4]], resolution=0.5),
 ]
 _targets = [
     dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),

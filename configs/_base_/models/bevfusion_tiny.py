@@ -35,4 +35,42 @@ embedding = dict(
     ),
     fuser=dict(type="ConvFuser", in_channels=[camera_channels, 64], out_channels=64),
 )
-model = dict(type="BEVFusion", embedding=embedding)
+# BEV decoder after the fuser (BEVFusion's `decoder`, CenterPoint's pts_backbone + pts_neck): the 2 m
+# fused map -> 1 m (out_size_factor 4 voxels) for the heads. Not pre-trained: fine-tuning initialises it.
+out_size_factor = 4
+bev_channels = 64  # channels of the fused map (ConvFuser out_channels; the lidar map alone is also 64)
+decoder = dict(
+    backbone=dict(type="SECOND", in_channels=bev_channels, out_channels=[64, 128], layer_nums=[2, 2],
+                  layer_strides=[1, 2]),
+    neck=dict(type="SECONDFPN", in_channels=[64, 128], out_channels=[64, 64], upsample_strides=[2, 4]),
+)
+# CenterPoint's six nuScenes task groups.
+tasks = [
+    dict(class_names=["car"]),
+    dict(class_names=["truck", "construction_vehicle"]),
+    dict(class_names=["bus", "trailer"]),
+    dict(class_names=["barrier"]),
+    dict(class_names=["motorcycle", "bicycle"]),
+    dict(class_names=["pedestrian", "traffic_cone"]),
+]
+object_head = dict(
+    type="CenterHead",
+    in_channels=128,
+    tasks=tasks,
+    common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2)),
+    share_conv_channel=64,
+    head_conv=32,
+    point_cloud_range=point_cloud_range,
+    voxel_size=voxel_size,
+    out_size_factor=out_size_factor,
+    train_cfg=dict(gaussian_overlap=0.1, min_radius=2, max_objs=500,
+                   code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]),
+    test_cfg=dict(post_center_limit_range=[-40.0, -40.0, -10.0, 40.0, 40.0, 10.0], max_per_img=500,
+                  score_threshold=0.05, pre_max_size=1000, post_max_size=83, nms_type="rotate", nms_thr=0.2),
+)
+# BEV map segmentation of the six layers on the grid of the tiny range at 0.5 m (BEVFusion: +-50 m).
+map_range = [point_cloud_range[0], point_cloud_range[1], point_cloud_range[3], point_cloud_range[4]]
+map_resolution = 0.5
+map_head = dict(type="BEVSegHead", in_channels=128, input_range=map_range, output_range=map_range,
+                resolution=map_resolution, channels=64, num_convs=2, loss="focal")
+model = dict(type="BEVFusion", embedding=embedding, decoder=decoder, heads=dict(object=object_head, map=map_head))

@@ -6,8 +6,9 @@ Identity: ``sample_idx`` (int), ``sample_token``, ``scene_token``, ``frame_idx``
 
 Lidar: ``lidar_path`` (absolute, checked to stay inside the data root),
 ``num_features``, ``point_features`` (column names), ``intensity_range``,
-``sweeps`` (list, newest first, at most ``max_sweeps``: ``path``,
-``timestamp``, ``sensor2lidar`` (4, 4) float64).
+``lidar_sensor2lidar`` (4, 4) float64 (the info's optional ``lidar.sensor2lidar``: raw
+keyframe sensor frame -> lidar frame; identity when absent), ``sweeps`` (list, newest
+first, at most ``max_sweeps``: ``path``, ``timestamp``, ``sensor2lidar`` (4, 4) float64).
 
 Cameras (N = the selected cameras, in ``cam_names`` order): ``img_paths``,
 ``img_sizes`` (N, 2) int64 (H, W) from the info; float32 matrices
@@ -175,6 +176,7 @@ class MultiModalDataset(Dataset):
             "num_features": int(lidar["num_features"]),
             "point_features": list(self.metainfo["point_features"]),
             "intensity_range": tuple(float(v) for v in self.metainfo["intensity_range"]),
+            "lidar_sensor2lidar": _f64(lidar["sensor2lidar"]) if "sensor2lidar" in lidar else np.eye(4),
         }
         sweeps = s["sweeps"] if self.max_sweeps is None else s["sweeps"][: self.max_sweeps]
         res["sweeps"] = [
@@ -212,6 +214,17 @@ class MultiModalDataset(Dataset):
             res.update(self._labels(s["annos"]))
         if self.with_nusc_gt and self.with_labels:
             res["gt_nusc_boxes"] = self._nusc_boxes(s, res["lidar2ego"], res["ego2global"])
+        if "kitti_calib" in s:  # KITTI: the label frame (rectified camera 0) and P2, for KITTI-form predictions
+            calib = s["kitti_calib"]
+            r0, tr, p2 = np.eye(4), np.eye(4), np.eye(4)
+            r0[:3, :3] = _f64(calib["R0_rect"]).reshape(3, 3)
+            tr[:3] = _f64(calib["Tr_velo_to_cam"]).reshape(3, 4)
+            p2[:3] = _f64(calib["P2"]).reshape(3, 4)
+            res["kitti_lidar2rect"], res["kitti_P2"] = r0 @ tr, p2
+        if self.with_labels and "kitti" in s.get("annos", {}):
+            from nsmae.datasets.converters.kitti import kitti_anno_from_info
+
+            res["gt_kitti_anno"] = kitti_anno_from_info(s)
         return res
 
     def _labels(self, annos: dict) -> dict:

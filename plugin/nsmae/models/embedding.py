@@ -73,8 +73,6 @@ class EmbeddingNetwork(nn.Module):
         if img_backbone is None and pts_middle_encoder is None:
             raise ConfigError("EmbeddingNetwork needs a camera branch (img_backbone + view_transform), a lidar "
                               "branch (pts_voxel_encoder + pts_middle_encoder), or both")
-        if img_backbone is not None and view_transform is None:
-            raise ConfigError("EmbeddingNetwork: img_backbone is set but view_transform is not (e.g. LSSTransform)")
         if pts_middle_encoder is not None and pts_voxel_encoder is None:
             raise ConfigError("EmbeddingNetwork: pts_middle_encoder is set but pts_voxel_encoder is not "
                               "(e.g. HardSimpleVFE)")
@@ -84,8 +82,12 @@ class EmbeddingNetwork(nn.Module):
         self.pts_voxel_encoder = MODELS.build(pts_voxel_encoder) if pts_voxel_encoder else None
         self.pts_middle_encoder = MODELS.build(pts_middle_encoder) if pts_middle_encoder else None
         self.fuser = MODELS.build(fuser) if fuser else None
-        self._vfe_takes_coords = self.pts_voxel_encoder is not None and "voxel_coords" in inspect.signature(
-            self.pts_voxel_encoder.forward).parameters
+        vfe_args = inspect.signature(self.pts_voxel_encoder.forward).parameters if self.pts_voxel_encoder else {}
+        self._vfe_takes_coords = "voxel_coords" in vfe_args
+        self._vfe_takes_img = "img_feats" in vfe_args  # voxel-level camera fusion (VFF's VoxelImageFusion)
+        if self.img_backbone is not None and self.view_transform is None and not self._vfe_takes_img:
+            raise ConfigError("EmbeddingNetwork: img_backbone is set but view_transform is not (e.g. LSSTransform), "
+                              "and no voxel encoder takes the image features (e.g. VoxelImageFusion)")
         # Fail at build time where both branches state their grids (custom parts are checked at forward).
         cam_grid = getattr(self.view_transform, "bev_size", None)
         lidar_grid = getattr(self.pts_middle_encoder, "output_shape", None)
@@ -120,6 +122,7 @@ class EmbeddingNetwork(nn.Module):
     ) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}
         bevs = []
+        img_feats = None
         n_samples = batch_size(batch)
         if self.has_camera:
             img = batch["img"] if img is None else img
@@ -128,8 +131,10 @@ class EmbeddingNetwork(nn.Module):
             feats = self.img_backbone(img.flatten(0, 1))  # (B*N, 3, H, W) -> tuple of (B*N, C, H/s, W/s)
             if self.img_neck is not None:
                 feats = self.img_neck(feats)
+            img_feats = feats
+        if self.has_camera and self.view_transform is not None:
             vt = self.view_transform(
-                feats,
+                img_feats,
                 batch["cam_intrinsic"],
                 batch["cam2lidar"],
                 batch.get("img_aug_matrix"),
@@ -145,7 +150,9 @@ class EmbeddingNetwork(nn.Module):
             voxels = batch["voxels"] if voxels is None else voxels
             num_points = batch["num_points"] if num_points is None else num_points
             voxel_coords = batch["voxel_coords"] if voxel_coords is None else voxel_coords
-            if self._vfe_takes_coords:
+            if self._vfe_takes_img:
+                feats = self.pts_voxel_encoder(voxels, num_points, voxel_coords, img_feats=img_feats, batch=batch)
+            elif self._vfe_takes_coords:
                 feats = self.pts_voxel_encoder(voxels, num_points, voxel_coords)
             else:
                 feats = self.pts_voxel_encoder(voxels, num_points)  # (V, F)

@@ -94,15 +94,13 @@ def test_kitti_labels_survive_the_lidar_frame_round_trip(frame):
     p2, lidar2cam = _calib(KITTI / "calib" / f"{frame}.txt")
     gt = read_kitti_label(KITTI / "label_2" / f"{frame}.txt")
     keep = gt["name"] != "DontCare"
-    # independent float64 construction of lidar-frame boxes: bottom centre -> geometric centre in the camera
-    # frame, into the Velodyne frame with the inverse calibration; heading from the camera x-z plane
+    # lidar-frame boxes as the KITTI converter defines them (mmdet3d / OpenPCDet), in float64: the bottom
+    # centre into the Velodyne frame with the inverse calibration, lifted h/2 along lidar z; yaw = -ry - pi/2
     loc, dims, ry = gt["location"][keep], gt["dimensions"][keep], gt["rotation_y"][keep]
-    centre_cam = loc - np.stack([np.zeros(len(loc)), dims[:, 0] / 2, np.zeros(len(loc))], 1)
     cam2lidar = np.linalg.inv(lidar2cam)
-    centre = centre_cam @ cam2lidar[:3, :3].T + cam2lidar[:3, 3]
-    heading_cam = np.stack([np.cos(ry), np.zeros(len(ry)), -np.sin(ry)], 1)  # KITTI ry=0: +x_cam
-    heading = heading_cam @ cam2lidar[:3, :3].T
-    boxes = np.concatenate([centre, dims[:, [2, 1, 0]], np.arctan2(heading[:, 1], heading[:, 0])[:, None]], 1)
+    bottom = loc @ cam2lidar[:3, :3].T + cam2lidar[:3, 3]
+    centre = bottom + np.stack([np.zeros(len(loc)), np.zeros(len(loc)), dims[:, 0] / 2], 1)
+    boxes = np.concatenate([centre, dims[:, [2, 1, 0]], (-ry - np.pi / 2)[:, None]], 1)
     classes = sorted(set(gt["name"][keep]))
     labels = np.array([classes.index(n) for n in gt["name"][keep]])
     anno = lidar_boxes_to_kitti_anno(boxes, np.ones(len(boxes)), labels, classes, lidar2cam, p2, (375, 1242))

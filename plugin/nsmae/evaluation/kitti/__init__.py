@@ -339,8 +339,10 @@ def lidar_boxes_to_kitti_anno(
 
     Args:
         boxes: (K, >=7) lidar-frame boxes; scores (K,); labels (K,) into ``classes`` (KITTI names).
-        lidar2cam: 4x4 lidar -> rectified camera frame (``R0_rect @ Tr_velo_to_cam``).
-        cam_intrinsic: 4x4 (or 3x4) projection of that camera frame into the image (KITTI's ``P2``).
+        lidar2cam: 4x4 lidar -> rectified camera-0 frame (``R0_rect @ Tr_velo_to_cam``), the frame of
+            KITTI's label ``location``.
+        cam_intrinsic: 4x4 (or 3x4) projection of that frame into the image (KITTI's ``P2``, with its
+            stereo-baseline column).
         image_shape: (H, W) of the image; the 2D boxes are clipped to it and boxes whose projection
             misses the image are dropped (as mmdetection3d's ``convert_valid_bboxes``). None: no clipping.
     Returns:
@@ -359,11 +361,14 @@ def lidar_boxes_to_kitti_anno(
     if len(boxes) and (labels.min() < 0 or labels.max() >= len(classes)):
         raise DataError(f"lidar_boxes_to_kitti_anno: labels {sorted(set(labels.tolist()))} out of range for "
                         f"classes {list(classes)}")
+    # The KITTI converter's convention (mmdetection3d's and OpenPCDet's): the bottom centre is mapped
+    # through the calibration, the box stays upright along lidar z and yaw = -rotation_y - pi/2, so a
+    # converted label comes back exactly.
     centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
-    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1) @ t[:3, :3].T
-    rel = np.stack([centre[:, 2], -centre[:, 0], -centre[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 5],
-                    np.arctan2(-heading[:, 0], heading[:, 2])], axis=1)
-    location, dimensions, rotation_y = nsmae_to_kitti_boxes(rel)
+    bottom = boxes[:, :3] - np.stack([np.zeros(len(boxes)), np.zeros(len(boxes)), boxes[:, 5] / 2], axis=1)
+    location = bottom @ t[:3, :3].T + t[:3, 3]
+    dimensions = boxes[:, [5, 4, 3]]
+    rotation_y = _wrap(-boxes[:, 6] - np.pi / 2)
     corners = _box_corners(boxes) @ (p @ t)[:3, :3].T + (p @ t)[:3, 3]  # (K, 8, 3) homogeneous pixels
     front = corners[..., 2] > 1e-3
     u = np.where(front, corners[..., 0] / np.where(front, corners[..., 2], 1.0), np.nan)

@@ -166,13 +166,17 @@ class BEVDetector3D(nn.Module):
                                                     _np(batch["lidar2ego"][i]), _np(batch["ego2global"][i]),
                                                     classes=self.classes)
         if "kitti" in self.box_formats:
-            for key in ("lidar2cam", "cam_intrinsic"):
-                if key not in batch:
-                    raise DataError(f"{type(self).__name__}: KITTI output needs batch[{key!r}] (it has {sorted(batch)})")
-            shape = batch["img_shape"][i] if "img_shape" in batch else None
-            out["kitti_anno"] = lidar_boxes_to_kitti_anno(
-                boxes.numpy(), scores.numpy(), labels.numpy(), self.classes, _np(batch["lidar2cam"][i])[0],
-                _np(batch["cam_intrinsic"][i])[0], None if shape is None else _np(shape).reshape(-1, 2)[0])
+            if "kitti_lidar2rect" in batch:  # a KITTI sample: the label frame and P2 from its calibration
+                lidar2rect, proj = _np(batch["kitti_lidar2rect"][i]), _np(batch["kitti_P2"][i])
+            elif "lidar2img" in batch and "lidar2cam" in batch:  # any other camera 0
+                lidar2rect, proj = _np(batch["lidar2cam"][i])[0], _np(batch["cam_intrinsic"][i])[0]
+            else:
+                raise DataError(f"{type(self).__name__}: KITTI output needs kitti_lidar2rect / kitti_P2 or the "
+                                f"camera matrices in the batch (it has {sorted(batch)})")
+            shape = batch.get("ori_img_shape", batch.get("img_sizes"))
+            shape = None if shape is None else _np(shape[i]).reshape(-1, 2)[0]
+            out["kitti_anno"] = lidar_boxes_to_kitti_anno(boxes.numpy(), scores.numpy(), labels.numpy(), self.classes,
+                                                          lidar2rect, proj, shape)
         return out
 
 

@@ -12,7 +12,9 @@ The detection contract every head follows:
   ``labels_3d`` (K,).
 """
 
+from nsmae.models.heads.anchor_head import AnchorHead3D
 from nsmae.models.heads.bev_seg_head import BEVSegHead
+from nsmae.models.heads.center_head import CenterHead
 from nsmae.models.heads.transfusion_head import TransFusionHead
 
-__all__ = ["BEVSegHead", "TransFusionHead"]
+__all__ = ["AnchorHead3D", "BEVSegHead", "CenterHead", "TransFusionHead"]

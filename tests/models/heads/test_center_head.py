@@ -1,0 +1,343 @@
+"""CenterHead: hand-worked targets, losses against float64 formulas, encode -> decode round trips, overfitting."""
+
+import math
+
+import pytest
+import torch
+
+import nsmae.models.heads.center_head  # noqa: F401  (registers CenterHead until heads/__init__ imports it)
+from nsmae.errors import ConfigError, DataError
+from nsmae.models.heads.center_head import CenterHead
+from nsmae.registry import MODELS
+from nsmae.structures import CLASSES, KITTI_CLASSES
+
+# 16 m x 16 m, voxel 0.1 m, stride 8: a 20 x 20 map of 0.8 m cells.
+PCR = [-8.0, -8.0, -3.0, 8.0, 8.0, 3.0]
+VOXEL = [0.1, 0.1, 0.2]
+CELL = 0.8
+TASKS = [dict(class_names=["car"]), dict(class_names=["truck", "construction_vehicle", "bus"]),
+         dict(class_names=["pedestrian", "traffic_cone"])]
+NAN = float("nan")
+
+
+def _head(**kw):
+    cfg = dict(in_channels=8, tasks=TASKS, classes=CLASSES, share_conv_channel=8, head_conv=8,
+               point_cloud_range=PCR, voxel_size=VOXEL, out_size_factor=8)
+    cfg.update(kw)
+    return CenterHead(**cfg)
+
+
+def _mmdet3d_gaussian_radius(height, width, min_overlap):
+    """mmdet3d.models.utils.gaussian_radius, in Python floats."""
+    b1 = height + width
+    c1 = width * height * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(b1**2 - 4 * c1)) / 2
+    b2 = 2 * (height + width)
+    c2 = (1 - min_overlap) * width * height
+    r2 = (b2 + math.sqrt(b2**2 - 16 * c2)) / 2
+    a3, b3, c3 = 4 * min_overlap, -2 * min_overlap * (height + width), (min_overlap - 1) * width * height
+    r3 = (b3 + math.sqrt(b3**2 - 4 * a3 * c3)) / 2
+    return min(r1, r2, r3)
+
+
+def _ideal_preds(head, targets):
+    """Prediction maps a perfect network would give: the Gaussian heatmap as logits, the codes at the target cells."""
+    sizes = {"reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2}
+    names = [n for n in sizes if n in head.task_heads[0].heads]
+    preds = []
+    for tg in targets:
+        hm = tg["heatmap"].double().clamp(1e-6, 1 - 1e-6)
+        b_n, _, ny, nx = hm.shape
+        code = torch.zeros(b_n, head.code_size, ny * nx)
+        for b in range(b_n):
+            m = tg["mask"][b]
+            code[b][:, tg["ind"][b][m]] = tg["anno_box"][b][m].T
+        code = code.view(b_n, -1, ny, nx)
+        pred = dict(heatmap=torch.log(hm / (1 - hm)).float())
+        start = 0
+        for n in names:
+            pred[n] = code[:, start : start + sizes[n]]
+            start += sizes[n]
+        preds.append(pred)
+    return preds
+
+
+def _match(pred, gt_boxes, gt_labels):
+    """Order the predictions like the ground truth (nearest centre) and check the count."""
+    assert pred["boxes_3d"].shape[0] == gt_boxes.shape[0]
+    d = torch.cdist(gt_boxes[:, :2].double(), pred["boxes_3d"][:, :2].double())
+    idx = d.argmin(1)
+    assert sorted(idx.tolist()) == list(range(gt_boxes.shape[0]))
+    return pred["boxes_3d"][idx], pred["labels_3d"][idx], pred["scores_3d"][idx]
+
+
+def _assert_boxes_close(got, want, atol=1e-4):
+    got, want = got.double(), want.double()
+    yaw_err = torch.remainder(got[:, 6] - want[:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert yaw_err.abs().max() < atol
+    other = [c for c in range(want.shape[1]) if c != 6]
+    torch.testing.assert_close(got[:, other], want[:, other], atol=atol, rtol=0)
+
+
+# ----------------------------------------------------------------- targets
+def test_targets_hand_worked_single_box():
+    head = _head(train_cfg=dict(gaussian_overlap=0.1, min_radius=2))
+    # a bus (class 3 -> task 1, channel 2) at x = 1.0, y = -2.3
+    box = torch.tensor([[1.0, -2.3, 0.5, 12.0, 3.2, 3.0, 0.3, 1.0, -0.5]])
+    tg = head.get_targets([box], [torch.tensor([3])])
+    # centre in cells: ((1 + 8) / 0.8, (-2.3 + 8) / 0.8) = (11.25, 7.125) -> column 11, row 7
+    assert tg[1]["mask"][0].tolist() == [True] + [False] * 499
+    assert int(tg[1]["ind"][0, 0]) == 7 * 20 + 11
+    want = [0.25, 0.125, 0.5, math.log(12.0), math.log(3.2), math.log(3.0), math.sin(0.3), math.cos(0.3), 1.0, -0.5]
+    torch.testing.assert_close(tg[1]["anno_box"][0, 0].double(), torch.tensor(want, dtype=torch.float64),
+                               atol=1e-5, rtol=0)
+    assert not tg[0]["mask"].any() and not tg[2]["mask"].any()
+    assert tg[0]["heatmap"].abs().sum() == 0 and tg[2]["heatmap"].abs().sum() == 0
+
+    # radius: width = dx / 0.1 / 8 = 15 cells, length = dy / 0.8 = 4 cells; gaussian_radius((length, width), 0.1)
+    # r3 = (-3.8 + sqrt(3.8^2 + 4 * 0.4 * 54)) / 2 = 3.121 is the smallest -> int 3 -> max(2, 3) = 3
+    r = _mmdet3d_gaussian_radius(4.0, 15.0, 0.1)
+    assert abs(r - (-3.8 + math.sqrt(3.8**2 + 1.6 * 54)) / 2) < 1e-12 and max(2, int(r)) == 3
+    sigma = (2 * 3 + 1) / 6
+    rows, cols = torch.meshgrid(torch.arange(20.0), torch.arange(20.0), indexing="ij")
+    d2 = (rows - 7) ** 2 + (cols - 11) ** 2
+    window = ((rows - 7).abs() <= 3) & ((cols - 11).abs() <= 3)
+    expected = torch.where(window, torch.exp(-d2.double() / (2 * sigma**2)), torch.zeros(()))
+    hm = tg[1]["heatmap"][0]
+    assert hm[2, 7, 11] == 1.0
+    torch.testing.assert_close(hm[2].double(), expected, atol=1e-6, rtol=0)
+    assert hm[:2].abs().sum() == 0
+
+
+def test_targets_skip_ignored_offmap_and_cap_in_class_order():
+    head = _head(train_cfg=dict(max_objs=2))
+    boxes = torch.tensor([
+        [0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # construction_vehicle
+        [3.0, 3.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # truck
+        [-3.0, 3.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # truck (third of the task: over max_objs)
+        [-8.1, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # car, centre left of the map: skipped
+        [1.0, 1.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # label -1: ignored
+        [2.0, 2.0, 0.0, 2.0, 2.0, 2.0, 0.0, 0.0, 0.0],  # barrier: in no task
+    ])
+    labels = torch.tensor([2, 1, 1, 0, -1, 5])
+    tg = head.get_targets([boxes], [labels])
+    # task 1 is filled class by class (trucks first), capped at 2 slots
+    cells = [int(tg[1]["ind"][0, k]) for k in range(2)]
+    assert tg[1]["mask"][0].tolist() == [True, True]
+    assert cells == [13 * 20 + 13, 13 * 20 + 6]  # (3, 3) -> col/row 13; (-3, 3) -> col 6, row 13
+    assert tg[1]["heatmap"][0, 1].sum() == 0  # the construction vehicle was capped away
+    assert not tg[0]["mask"].any() and tg[0]["heatmap"].sum() == 0
+    assert not tg[2]["mask"].any() and tg[2]["heatmap"].sum() == 0
+
+
+# ----------------------------------------------------------------- losses
+def _gt():
+    boxes = [
+        torch.tensor([[1.0, -2.3, 0.5, 4.0, 1.8, 1.5, 0.3, 1.0, -0.5],
+                      [-4.1, 3.3, -0.2, 10.0, 2.8, 3.2, 2.8, NAN, NAN],
+                      [5.2, 5.9, 0.1, 0.7, 0.6, 1.7, -1.2, 0.3, 0.2]]),
+        torch.tensor([[-6.0, -6.5, 0.0, 4.5, 2.0, 1.6, -3.0, -2.0, 0.5]]),
+    ]
+    labels = [torch.tensor([0, 1, 8]), torch.tensor([0])]
+    return boxes, labels
+
+
+def test_losses_against_float64_formulas():
+    torch.manual_seed(0)
+    head = _head()
+    preds = head(torch.randn(2, 8, 20, 20))
+    boxes, labels = _gt()
+    losses = head.loss(preds, boxes, labels)
+    assert sorted(losses) == sorted(f"loss_{k}_task{t}" for k in ("heatmap", "bbox") for t in range(3))
+    targets = head.get_targets(boxes, labels)
+    weights = [1.0] * 8 + [0.2, 0.2]
+    task_of = {0: (0, 0), 1: (1, 0), 8: (2, 0)}
+    for t in range(3):
+        # focal loss: CenterNet's formula on the clipped sigmoid, normalised by the number of peaks
+        p = torch.sigmoid(preds[t]["heatmap"].double()).clamp(1e-4, 1 - 1e-4)
+        y = targets[t]["heatmap"].double()
+        pos = (y == 1).double()
+        focal = (-torch.log(p) * (1 - p) ** 2 * pos - torch.log(1 - p) * p**2 * (1 - y) ** 4).sum()
+        assert pos.sum() > 0
+        torch.testing.assert_close(losses[f"loss_heatmap_task{t}"].double(), focal / pos.sum(), rtol=1e-5, atol=0)
+
+        # L1 with code weights at each object's cell, NaN velocity left out, / (objects + 1e-4) * 0.25
+        code = torch.cat([preds[t][k].detach().double() for k in ("reg", "height", "dim", "rot", "vel")], dim=1)
+        total, count = 0.0, 0
+        for b in range(2):
+            for box, lab in zip(boxes[b].double().tolist(), labels[b].tolist()):
+                if task_of[lab][0] != t:
+                    continue
+                cx, cy = (box[0] + 8) / CELL, (box[1] + 8) / CELL
+                i, j = math.floor(cx), math.floor(cy)
+                want = [cx - i, cy - j, box[2], *map(math.log, box[3:6]), math.sin(box[6]), math.cos(box[6]),
+                        box[7], box[8]]
+                for c, (w, v) in enumerate(zip(weights, want)):
+                    if not math.isnan(v):
+                        total += w * abs(float(code[b, c, j, i]) - v)
+                count += 1
+        want_bbox = 0.25 * total / (count + 1e-4)
+        assert abs(losses[f"loss_bbox_task{t}"].item() - want_bbox) < 1e-4 * max(1.0, want_bbox)
+
+
+def test_every_parameter_gets_a_gradient():
+    torch.manual_seed(1)
+    head = _head()
+    boxes, labels = _gt()
+    losses = head.loss(head(torch.randn(2, 8, 20, 20)), boxes, labels)
+    assert all(torch.isfinite(v) for v in losses.values())
+    sum(losses.values()).backward()
+    for name, p in head.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+
+
+@pytest.mark.parametrize("boxes", [[torch.zeros(0, 9), torch.zeros(0, 9)], None])
+def test_zero_gt_gives_finite_losses(boxes):
+    torch.manual_seed(2)
+    head = _head()
+    if boxes is None:  # one sample empty, one with a box
+        boxes = [torch.zeros(0, 9), torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0, 0.0, 0.0]])]
+        labels = [torch.zeros(0, dtype=torch.long), torch.tensor([0])]
+    else:
+        labels = [torch.zeros(0, dtype=torch.long)] * 2
+    losses = head.loss(head(torch.randn(2, 8, 20, 20)), boxes, labels)
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert losses["loss_bbox_task1"] == 0 and losses["loss_heatmap_task1"] > 0
+    sum(losses.values()).backward()
+    assert all(p.grad is not None for p in head.parameters())
+
+
+# ----------------------------------------------------------------- decoding
+def _scene():
+    boxes = torch.tensor([
+        [1.0, -2.3, 0.5, 4.0, 1.8, 1.5, 0.3, 1.0, -0.5],  # car
+        [-4.1, 3.3, -0.2, 10.0, 2.8, 3.2, 2.8, 0.0, 4.0],  # truck, rotated
+        [4.4, 5.9, 0.1, 6.0, 3.0, 3.0, -3.05, -1.5, 0.0],  # bus, yaw near -pi
+        [5.2, -5.9, 0.1, 0.7, 0.6, 1.7, -1.2, 0.3, 0.2],  # pedestrian
+        [-6.1, -6.3, -0.4, 0.4, 0.4, 0.8, 0.0, 0.0, 0.0],  # traffic_cone
+        [-0.7, 6.6, 0.3, 4.6, 2.0, 1.6, math.pi - 0.01, 0.0, -3.0],  # car, yaw near +pi
+    ])
+    labels = torch.tensor([0, 1, 3, 8, 9, 0])
+    return boxes, labels
+
+
+@pytest.mark.parametrize("test_cfg", [
+    dict(score_threshold=0.99, nms_type="rotate", nms_thr=0.2),
+    dict(score_threshold=0.1, max_pool_nms=True, nms_type="circle", min_radius=[4, 12, 0.175]),
+])
+def test_encode_decode_round_trip(test_cfg):
+    head = _head(test_cfg=test_cfg)
+    boxes, labels = _scene()
+    other = torch.tensor([[2.0, 2.0, 0.0, 4.0, 2.0, 1.5, -0.7, 0.5, 0.5]])
+    targets = head.get_targets([boxes, other], [labels, torch.tensor([0])])
+    out = head.predict(_ideal_preds(head, targets))
+    assert len(out) == 2
+    for pred, (gt_b, gt_l) in zip(out, [(boxes, labels), (other, torch.tensor([0]))]):
+        assert pred["boxes_3d"].dtype == torch.float32 and pred["labels_3d"].dtype == torch.long
+        assert (pred["scores_3d"].diff() <= 0).all()
+        got_b, got_l, got_s = _match(pred, gt_b, gt_l)
+        _assert_boxes_close(got_b, gt_b)
+        assert got_l.tolist() == gt_l.tolist()
+        assert (got_s > 0.99).all()
+        assert (pred["boxes_3d"][:, 6] >= -math.pi).all() and (pred["boxes_3d"][:, 6] < math.pi).all()
+
+
+def test_round_trip_without_velocity_kitti():
+    head = CenterHead(8, [dict(class_names=["Car"]), dict(class_names=["Pedestrian", "Cyclist"])],
+                      classes=KITTI_CLASSES, common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2)),
+                      share_conv_channel=8, head_conv=8, point_cloud_range=[0.0, -8.0, -3.0, 16.0, 8.0, 1.0],
+                      voxel_size=VOXEL, out_size_factor=8, test_cfg=dict(score_threshold=0.99))
+    boxes = torch.tensor([[3.3, 1.1, -1.0, 3.9, 1.6, 1.5, 1.9], [9.0, -4.0, -0.9, 0.8, 0.6, 1.8, -0.4],
+                          [12.5, 5.5, -0.8, 1.8, 0.6, 1.7, 3.0]])
+    labels = torch.tensor([0, 1, 2])
+    targets = head.get_targets([boxes], [labels])
+    assert targets[0]["anno_box"].shape[-1] == 8
+    (pred,) = head.predict(_ideal_preds(head, targets))
+    assert pred["boxes_3d"].shape == (3, 7)
+    got_b, got_l, _ = _match(pred, boxes, labels)
+    _assert_boxes_close(got_b, boxes)
+    assert got_l.tolist() == [0, 1, 2]
+
+
+def test_decode_filters_range_and_caps_post_max_size():
+    head = _head(test_cfg=dict(score_threshold=0.99, post_center_limit_range=[-8, -8, -3, 0, 8, 3],
+                               post_max_size=1))
+    boxes, labels = _scene()
+    (pred,) = head.predict(_ideal_preds(head, head.get_targets([boxes], [labels])))
+    # x <= 0 keeps the truck, the cone and the second car; one box per task survives
+    assert sorted(pred["labels_3d"].tolist()) == [0, 1, 9]
+    assert (pred["boxes_3d"][:, 0] <= 0).all()
+
+
+def test_overfit_three_boxes():
+    torch.manual_seed(0)
+    head = _head(in_channels=16, share_conv_channel=16, head_conv=16,
+                 test_cfg=dict(score_threshold=0.3, nms_thr=0.1))
+    feats = torch.randn(1, 16, 20, 20)
+    boxes = [torch.tensor([[2.3, -3.1, 0.4, 4.2, 1.9, 1.6, 0.5, 2.0, 0.0],
+                           [-4.4, 4.9, 0.0, 9.0, 2.7, 3.1, -2.0, 0.0, 1.0],
+                           [5.5, 5.6, -0.3, 0.6, 0.7, 1.8, 1.0, 0.5, -0.5]])]
+    labels = [torch.tensor([0, 1, 8])]
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    for _ in range(100):
+        opt.zero_grad()
+        losses = head.loss(head(feats), boxes, labels)
+        sum(losses.values()).backward()
+        opt.step()
+    head.eval()
+    (pred,) = head.predict(head(feats))
+    assert sorted(pred["labels_3d"][:3].tolist()) == [0, 1, 8]  # the three best detections are the three boxes
+    for gt, lab in zip(boxes[0], labels[0].tolist()):
+        mine = pred["labels_3d"] == lab
+        assert mine.any(), lab
+        best = pred["boxes_3d"][mine][pred["scores_3d"][mine].argmax()]
+        assert torch.linalg.vector_norm(best[:2] - gt[:2]) < 0.5, (lab, best, gt)
+
+
+# ----------------------------------------------------------------- construction and errors
+def test_structure_init_and_registry():
+    head = MODELS.build(dict(type="CenterHead", in_channels=[8], tasks=TASKS, share_conv_channel=8, head_conv=8,
+                             point_cloud_range=PCR, voxel_size=VOXEL, out_size_factor=8))
+    keys = set(head.state_dict())
+    assert {"shared_conv.conv.weight", "shared_conv.bn.running_mean", "task_heads.1.heatmap.0.conv.weight",
+            "task_heads.1.heatmap.0.bn.weight", "task_heads.1.heatmap.1.weight", "task_heads.0.vel.1.bias"} <= keys
+    assert head.task_heads[1].heatmap[1].out_channels == 3
+    assert torch.allclose(head.task_heads[2].heatmap[1].bias, torch.full((2,), -2.19))
+    out = head(torch.randn(1, 8, 20, 20))
+    assert [sorted(o) for o in out] == [sorted(["heatmap", "reg", "height", "dim", "rot", "vel"])] * 3
+    assert out[0]["dim"].shape == (1, 3, 20, 20)
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="'lorry' is not in classes"):
+        _head(tasks=[dict(class_names=["lorry"])])
+    with pytest.raises(ConfigError, match="is in tasks\\[0\\] and tasks\\[1\\]"):
+        _head(tasks=[dict(class_names=["car"]), dict(class_names=["car"])])
+    with pytest.raises(ConfigError, match="common_heads.dim"):
+        _head(common_heads=dict(reg=(2, 2), height=(1, 2), dim=(2, 2), rot=(2, 2)))
+    with pytest.raises(ConfigError, match="code_weights needs 10"):
+        _head(train_cfg=dict(code_weights=[1.0] * 8))
+    with pytest.raises(ConfigError, match="unknown train_cfg keys \\['grid_size'\\]"):
+        _head(train_cfg=dict(grid_size=[1440, 1440, 40]))
+    with pytest.raises(ConfigError, match="min_radius needs 3"):
+        _head(test_cfg=dict(nms_type="circle", min_radius=[4, 12]))
+    with pytest.raises(ConfigError, match="nms_type"):
+        _head(test_cfg=dict(nms_type="soft"))
+    with pytest.raises(ConfigError, match="only type='L1Loss'"):
+        _head(loss_bbox=dict(type="SmoothL1Loss"))
+
+
+def test_data_errors():
+    head = _head()
+    preds = head(torch.randn(1, 8, 20, 20))
+    with pytest.raises(DataError, match="the BEV map is 10 x 10"):
+        head.loss(head(torch.randn(1, 8, 10, 10)), [torch.zeros(0, 9)], [torch.zeros(0, dtype=torch.long)])
+    with pytest.raises(DataError, match="has label 10"):
+        head.loss(preds, [torch.zeros(1, 9) + 1], [torch.tensor([10])])
+    with pytest.raises(DataError, match="must be \\(M, 9\\)"):
+        head.loss(preds, [torch.zeros(1, 7) + 1], [torch.tensor([0])])
+    with pytest.raises(DataError, match="non-finite"):
+        head.loss(preds, [torch.full((1, 9), NAN)], [torch.tensor([0])])
+    with pytest.raises(DataError, match="batch size 1"):
+        head.loss(preds, [torch.zeros(0, 9)] * 2, [torch.zeros(0, dtype=torch.long)] * 2)
