@@ -1,4 +1,4 @@
-"""Loading steps: multi-view images, lidar points (with sweeps) and BEV map masks."""
+"""Loading steps: multi-view images, lidar points (with sweeps; ``.bin``, ``.pcd``, ``.ply``) and BEV map masks."""
 
 from __future__ import annotations
 
@@ -13,7 +13,10 @@ from nsmae.pipelines.transforms_3d import bev_grid_shape, warp_bev_raster
 from nsmae.registry import TRANSFORMS
 from nsmae.structures import MAP_LAYERS
 
-__all__ = ["LoadMultiViewImages", "LoadPoints", "LoadMapMasks", "sample_name"]
+__all__ = [
+    "LoadMultiViewImages", "LoadPoints", "LoadMapMasks", "POINT_CLOUD_EXTENSIONS", "point_file_features",
+    "read_point_file", "sample_name",
+]
 
 
 def sample_name(results: dict) -> str:
@@ -67,26 +70,123 @@ class LoadMultiViewImages:
         return results
 
 
-def _read_points(path: str, num_features: int, results: dict, what: str) -> np.ndarray:
+#: Point file extensions read through open3d's tensor IO (every other extension is raw float32 ``.bin``).
+POINT_CLOUD_EXTENSIONS = (".pcd", ".ply")
+
+
+def _point_cloud_columns(path: str) -> dict[str, np.ndarray]:
+    """The per-point columns of a ``.pcd`` / ``.ply`` file, read with ``open3d.t.io.read_point_cloud``.
+
+    ``x``, ``y``, ``z`` come from open3d's ``positions``; every other attribute of one value
+    per point (``intensity``, ``ring``, ``time``, ...) is a column under its own name. Wider
+    attributes (``colors``, ``normals``) are listed as ``name[0]``, ``name[1]``, ...
+    """
+    try:
+        import open3d as o3d
+    except ImportError as e:  # a declared dependency; say so rather than fail obscurely
+        raise DataError(f"reading {path} needs open3d (pip install open3d): {e}") from e
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    attrs = {k: cloud.point[k].numpy() for k in cloud.point}
+    if "positions" not in attrs:
+        raise DataError(f"point file {path} cannot be read: open3d found no points in it (malformed, or a cloud "
+                        f"of 0 points, which open3d does not read)")
+    pos = attrs.pop("positions").reshape(-1, 3)
+    cols = {"x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2]}
+    for name, arr in attrs.items():
+        arr = arr.reshape(len(pos), -1)
+        if arr.shape[1] == 1:
+            cols[name] = arr[:, 0]
+        else:
+            cols.update({f"{name}[{i}]": arr[:, i] for i in range(arr.shape[1])})
+    return cols
+
+
+def point_file_features(path: str | os.PathLike) -> list[str]:
+    """The columns a ``.pcd`` / ``.ply`` file offers, in the default order of :func:`read_point_file`.
+
+    The order: ``x, y, z``, then ``intensity`` when present, then the other attributes
+    sorted by name.
+    """
+    return _default_order(_point_cloud_columns(str(path)))
+
+
+def _default_order(names) -> list[str]:
+    rest = sorted(n for n in names if n not in ("x", "y", "z", "intensity"))
+    return ["x", "y", "z"] + (["intensity"] if "intensity" in names else []) + rest
+
+
+def read_point_file(path: str | os.PathLike, num_features: int | None = None,
+                    features: Sequence[str] | None = None) -> np.ndarray:
+    """Read a point file into an (N, F) float32 array, the reader chosen by the file extension.
+
+    - ``.pcd`` / ``.ply`` (:data:`POINT_CLOUD_EXTENSIONS`, any case): open3d's tensor IO,
+      which keeps every per-point attribute. The columns are ``features`` in that order
+      (names as in :func:`point_file_features`: ``x``, ``y``, ``z``, ``intensity``, ``ring``,
+      ...), cut to the first ``num_features`` when given; without ``features``, the
+      file's default order :func:`point_file_features`. Values are cast to float32
+      (double positions lose precision beyond ~7 digits). NaN points are kept. (open3d
+      0.20's PLY reader skips properties typed ``char``, ``short``, ``ushort`` or ``uint``
+      with a warning; ``uchar``, ``int``, ``float``, ``double`` and the sized names such
+      as ``uint16`` are read. A skipped attribute is then reported as missing.)
+    - anything else (``.bin``, the default): raw float32 little-endian rows of
+      ``num_features`` values (required).
+
+    Raises:
+        DataError naming the file: missing; a ``.bin`` size that is not a multiple of
+        ``num_features * 4``; a PCD / PLY that open3d cannot read, or that lacks a requested
+        attribute (the message lists the attributes it has).
+    """
+    path = str(path)
     if not os.path.isfile(path):
-        raise DataError(f"{sample_name(results)}: {what} point file {path} does not exist")
+        raise DataError(f"point file {path} does not exist")
+    if path.lower().endswith(POINT_CLOUD_EXTENSIONS):
+        cols = _point_cloud_columns(path)
+        names = list(features) if features is not None else _default_order(cols)
+        if num_features is not None:
+            if len(names) < num_features:
+                raise DataError(f"point file {path}: num_features {num_features} but only {len(names)} feature "
+                                f"names {names}")
+            names = names[:num_features]
+        missing = [n for n in names if n not in cols]
+        if missing:
+            raise DataError(f"point file {path} has no attribute {missing} (requested {names}); it has "
+                            f"{list(cols)}")
+        n = len(cols["x"])
+        return np.stack([cols[c].astype(np.float32, copy=False) for c in names], axis=1).reshape(n, len(names))
+    if num_features is None:
+        raise DataError(f"point file {path}: a raw .bin file needs num_features")
     size = os.path.getsize(path)
     if size % (num_features * 4) != 0:
         raise DataError(
-            f"{sample_name(results)}: {what} point file {path} has {size} bytes, not a multiple of "
-            f"num_features * 4 = {num_features * 4} (float32 rows of {num_features} features): wrong "
-            f"num_features in the info, or a truncated file"
+            f"point file {path} has {size} bytes, not a multiple of num_features * 4 = {num_features * 4} "
+            f"(float32 rows of {num_features} features): wrong num_features in the info, or a truncated file"
         )
     return np.fromfile(path, dtype="<f4").reshape(-1, num_features)
+
+
+def _read_points(path: str, num_features: int, results: dict, what: str,
+                 features: Sequence[str] | None = None) -> np.ndarray:
+    if not os.path.isfile(path):
+        raise DataError(f"{sample_name(results)}: {what} point file {path} does not exist")
+    try:
+        return read_point_file(path, num_features, features)
+    except DataError as e:
+        raise DataError(f"{sample_name(results)}: {what} {e}") from e
 
 
 @TRANSFORMS.register_module()
 class LoadPoints:
     """Read the keyframe point cloud and up to ``max_sweeps`` previous sweeps into one (P, F) array.
 
-    Each file is float32 little-endian N x ``num_features`` in its sensor's frame;
-    a sweep is mapped into the keyframe lidar frame with its ``sensor2lidar``.
-    Points with any non-finite value are dropped and counted, never passed on.
+    Files are read by :func:`read_point_file`, chosen by extension: ``.bin`` (the
+    default) is float32 little-endian N x ``num_features``; ``.pcd`` / ``.ply`` go
+    through open3d's tensor IO and give the attributes named by the first
+    ``num_features`` of ``point_features`` (``x, y, z, intensity, ...``), in that
+    order, so both kinds yield the same columns. Each file is in its sensor's frame:
+    the keyframe is mapped into the lidar frame with ``lidar_sensor2lidar`` (the
+    info's optional ``lidar.sensor2lidar``; identity when absent), a sweep into
+    the keyframe lidar frame with its ``sensor2lidar``. Points with any non-finite
+    value are dropped and counted, never passed on.
 
     Args:
         use_dims: the file columns to keep: an int k (the first k) or a list of
@@ -107,8 +207,9 @@ class LoadPoints:
         ``num_nonfinite_points``: rows dropped for NaN / inf;
         ``num_points_per_cloud``: (1 + sweeps,) points kept per file.
     Raises:
-        DataError naming the sample and file: a missing file, or a size that is
-        not a multiple of ``num_features * 4`` bytes.
+        DataError naming the sample and file: a missing file, a ``.bin`` size that
+        is not a multiple of ``num_features * 4`` bytes, a ``.pcd`` / ``.ply`` that
+        lacks a requested attribute (listing those it has).
     """
 
     def __init__(self, use_dims: int | Sequence[int] | None = None, max_sweeps: int | None = None,
@@ -136,28 +237,41 @@ class LoadPoints:
             pts = pts[np.hypot(pts[:, 0], pts[:, 1]) >= self.remove_close]
         return pts, dropped
 
+    @staticmethod
+    def _transform(pts: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """``pts`` (P, F) with its xyz mapped by the 4x4 ``t`` (float64 maths, float32 result)."""
+        pts[:, :3] = (pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+        return pts
+
     def __call__(self, results: dict) -> dict:
         nf = int(results["num_features"])
         dims = self.use_dims if self.use_dims is not None else list(range(nf))
         if max(dims) >= nf:
             raise DataError(f"{sample_name(results)}: LoadPoints use_dims {dims} needs column {max(dims)}, but the "
                             f"point files have {nf} features ({results.get('point_features')})")
-        names = list(results.get("point_features") or [f"f{i}" for i in range(nf)])
+        file_features = results.get("point_features")
+        names = list(file_features or [f"f{i}" for i in range(nf)])
         feat_names = [names[d] for d in dims]
 
-        pts = _read_points(results["lidar_path"], nf, results, "lidar")
+        pts = _read_points(results["lidar_path"], nf, results, "lidar", file_features)
         key, dropped = self._prepare(pts, dims)
+        sensor2lidar = results.get("lidar_sensor2lidar")
+        if sensor2lidar is not None:
+            t = np.asarray(sensor2lidar, dtype=np.float64)
+            if t.shape != (4, 4):
+                raise DataError(f"{sample_name(results)}: lidar_sensor2lidar must be a 4x4 matrix, got shape "
+                                f"{t.shape}")
+            if not np.array_equal(t, np.eye(4)):
+                key = self._transform(key, t)
         clouds, lags = [key], [0.0]
         sweeps = results.get("sweeps", [])
         if self.max_sweeps is not None:
             sweeps = sweeps[: self.max_sweeps]
         for sw in sweeps:
-            raw = _read_points(sw["path"], nf, results, "sweep")
+            raw = _read_points(sw["path"], nf, results, "sweep", file_features)
             pts, d = self._prepare(raw, dims)
             dropped += d
-            t = np.asarray(sw["sensor2lidar"], dtype=np.float64)
-            pts[:, :3] = (pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
-            clouds.append(pts)
+            clouds.append(self._transform(pts, np.asarray(sw["sensor2lidar"], dtype=np.float64)))
             lags.append(float(results["timestamp"]) - float(sw["timestamp"]))
         counts = np.array([len(c) for c in clouds], dtype=np.int64)
         points = np.concatenate(clouds, axis=0).astype(np.float32, copy=False)
