@@ -1,5 +1,8 @@
-"""Real data: the nuScenes keyframe of mmdetection3d's demo, converted to our info format in tmp_path, loaded
-and projected. Independent checks use the calibration straight from the source JSON."""
+"""Real data: the nuScenes keyframe of mmdetection3d's demo, converted to our info format in tmp_path
+(:func:`~nsmae.datasets.converters.nuscenes.convert_mmdet3d_info_json`), loaded and projected. Our lidar frame
+is x forward, y left: the converter rotates boxes and calibration, LoadPoints the points (the info's
+``lidar.sensor2lidar``). Independent checks use the calibration straight from the source JSON (raw LIDAR_TOP
+frame), after undoing that rotation."""
 
 from __future__ import annotations
 
@@ -10,50 +13,19 @@ import numpy as np
 import pytest
 
 from nsmae.datasets import MultiModalDataset, write_infos
-from nsmae.structures import CLASSES, MAP_LAYERS, NUSCENES_CAMERAS
+from nsmae.datasets.converters.nuscenes import convert_mmdet3d_info_json
+from nsmae.structures import NUSCENES_CAMERAS
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
 SRC = DATA / "n015-2018-07-24-11-22-45+0800.pkl.json"
 pytestmark = pytest.mark.skipif(not SRC.is_file(), reason="shared nuScenes demo sample not present")
-
-
-def nuscenes_demo_infos(src: Path = SRC) -> dict:
-    """Our info dict for the demo keyframe, from mmdetection3d's v1.1 info (read from its JSON dump).
-
-    mmdet3d's ``bbox_3d`` is ``(x, y, z, l, w, h, yaw)`` in the lidar frame with the GEOMETRIC centre (the
-    annotated ``num_lidar_pts`` are reproduced with z as the centre, not the bottom) and yaw counter-clockwise
-    from +x: our box as is. Label -1 (an ignored class) is dropped; attributes are not in the info ("").
-    """
-    d = json.loads(src.read_text())
-    names = {v: k for k, v in d["metainfo"]["categories"].items()}
-    s = d["data_list"][0]
-    cams = {}
-    for name in NUSCENES_CAMERAS:
-        c = s["images"][name]
-        cams[name] = {"path": c["img_path"], "width": 1600, "height": 900, "cam_intrinsic": c["cam2img"],
-                      "cam2lidar": np.linalg.inv(np.array(c["lidar2cam"], np.float64)).tolist(),
-                      "cam2ego": c["cam2ego"], "timestamp": c["timestamp"]}
-    inst = [i for i in s["instances"] if i["bbox_label_3d"] >= 0]
-    vel = np.array([i["velocity"] for i in inst], np.float64)
-    annos = {"gt_boxes": [i["bbox_3d"] for i in inst], "gt_velocity": vel,  # NaN -> null when written
-             "gt_names": [names[i["bbox_label_3d"]] for i in inst], "gt_attrs": [""] * len(inst),
-             "num_lidar_pts": [int(i["num_lidar_pts"]) for i in inst],
-             "instance_ids": [f"demo_{k}" for k in range(len(inst))]}
-    sample = {"sample_idx": 0, "token": s["token"], "scene_token": "n015-2018-07-24-11-22-45+0800", "frame_idx": 0,
-              "timestamp": s["timestamp"], "ego2global": s["ego2global"],
-              "lidar": {"path": s["lidar_points"]["lidar_path"], "num_features": 5,
-                        "lidar2ego": s["lidar_points"]["lidar2ego"]},
-              "sweeps": [], "cameras": cams, "annos": annos}
-    meta = {"version": "1.0", "dataset": "nuscenes", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
-            "point_features": ["x", "y", "z", "intensity", "ring"], "intensity_range": [0.0, 255.0],
-            "conventions": "nsmae 1.0", "cameras": list(NUSCENES_CAMERAS), "split": "val"}
-    return {"metainfo": meta, "data_list": [sample]}
+R_TOP = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # p_ours = R_TOP @ p_LIDAR_TOP
 
 
 @pytest.fixture(scope="module")
 def item(tmp_path_factory):
     info = tmp_path_factory.mktemp("nusc") / "infos_val.json"
-    write_infos(info, nuscenes_demo_infos())
+    write_infos(info, convert_mmdet3d_info_json(SRC))
     pipeline = [dict(type="LoadPoints", use_dims=5, time_lag=False), dict(type="LoadMultiViewImages"),
                 dict(type="MakeDepthTargets", downsample=1, min_depth=1.0)]
     ds = MultiModalDataset(DATA, info, pipeline=pipeline, test_mode=True)
@@ -68,12 +40,17 @@ def test_points_and_images_load(item):
     assert r["img"].shape == (6, 900, 1600, 3) and r["img"].dtype == np.float32
     assert set(np.unique(r["points"][:, 4]).astype(int)) == set(range(32))  # 32 rings
     assert r["gt_bboxes_3d"].shape == (68, 9)  # 69 boxes, one of an ignored class
+    # the points come in our frame (x forward, y left): the raw LIDAR_TOP file rotated by lidar.sensor2lidar
+    raw = np.fromfile(DATA / json.loads(SRC.read_text())["data_list"][0]["lidar_points"]["lidar_path"], "<f4")
+    raw = raw.reshape(-1, 5)
+    assert np.allclose(r["points"][:, :3], raw[:, :3] @ R_TOP.T, atol=1e-5)
+    assert np.array_equal(r["points"][:, 3:], raw[:, 3:])
 
 
 def test_lidar_projects_into_every_camera_at_plausible_depths(item):
     r, coarse = item
     src = json.loads(SRC.read_text())["data_list"][0]["images"]
-    pts = r["points"][:, :3].astype(np.float64)
+    pts = r["points"][:, :3].astype(np.float64) @ R_TOP  # back to the raw LIDAR_TOP frame: R_TOP^T p
     for n, name in enumerate(NUSCENES_CAMERAS):
         l2c, k = np.array(src[name]["lidar2cam"]), np.array(src[name]["cam2img"])
         cam = pts @ l2c[:3, :3].T + l2c[:3, 3]

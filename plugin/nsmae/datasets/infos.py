@@ -15,7 +15,9 @@ The checks are explicit code (no jsonschema):
   (unique non-empty string), ``scene_token``, ``frame_idx`` (int >= 0),
   ``timestamp`` (finite seconds), ``ego2global`` (4x4 rigid), ``lidar``
   (``path``, ``num_features`` equal to ``len(point_features)``, 4x4 rigid
-  ``lidar2ego``), ``sweeps`` (a list, newest first: timestamps non-increasing
+  ``lidar2ego``; optional 4x4 rigid ``sensor2lidar``, the map of the raw
+  point file's sensor frame into the lidar frame, identity when absent),
+  ``sweeps`` (a list, newest first: timestamps non-increasing
   and not after the sample's; each with ``path``, ``timestamp``, 4x4 rigid
   ``sensor2lidar``), ``cameras`` (one entry for each of ``metainfo.cameras``
   and no other: ``path``, ``width`` and ``height`` (ints > 0), ``cam_intrinsic``
@@ -299,6 +301,8 @@ def _check_sample(ck: _Checker, s: Any, p: str, meta: dict) -> None:
                                            f"{meta['point_features']})", _kind(nf))
     ck.matrix(ck.get(lidar, "lidar2ego", f"{p}.lidar.lidar2ego", "a 4x4 transform"), f"{p}.lidar.lidar2ego",
               rigid=True)
+    if "sensor2lidar" in lidar:  # raw keyframe sensor frame -> lidar frame (identity when absent)
+        ck.matrix(lidar["sensor2lidar"], f"{p}.lidar.sensor2lidar", rigid=True)
 
     sweeps = ck.lst(ck.get(s, "sweeps", f"{p}.sweeps", "a list (may be empty)"), f"{p}.sweeps")
     prev = stamp
