@@ -58,4 +58,33 @@ embedding = dict(
     ),
     fuser=dict(type="ConvFuser", in_channels=[camera_channels, lidar_bev_channels], out_channels=256),
 )
-model = dict(type="BEVFusion", embedding=embedding)
+# BEVFusion's decoder and heads (its mmdet3d config): SECOND + SECONDFPN on the 180 x 180 fused map
+# (512 channels out), TransFusionHead (200 queries, one decoder layer) and the BEV map head
+# (six layers on [-50, 50] m at 0.5 m). Fine-tuning initialises these; NS-MAE pre-trains `embedding`.
+out_size_factor = bev_stride
+decoder = dict(
+    backbone=dict(type="SECOND", in_channels=256, out_channels=[128, 256], layer_nums=[5, 5], layer_strides=[1, 2]),
+    neck=dict(type="SECONDFPN", in_channels=[128, 256], out_channels=[256, 256], upsample_strides=[1, 2]),
+)
+object_head = dict(
+    type="TransFusionHead",
+    in_channels=512,
+    hidden_channel=128,
+    num_proposals=200,
+    num_decoder_layers=1,
+    num_heads=8,
+    ffn_channel=256,
+    dropout=0.1,
+    nms_kernel_size=3,
+    point_cloud_range=point_cloud_range,
+    voxel_size=voxel_size,
+    out_size_factor=out_size_factor,
+    train_cfg=dict(gaussian_overlap=0.1, min_radius=2,
+                   code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],
+                   assigner=dict(cls_cost=0.15, reg_cost=0.25, iou_cost=0.25)),
+    test_cfg=dict(score_threshold=0.0, post_center_range=[-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]),
+)
+map_head = dict(type="BEVSegHead", in_channels=512,
+                input_range=[point_cloud_range[0], point_cloud_range[1], point_cloud_range[3], point_cloud_range[4]],
+                output_range=[-50.0, -50.0, 50.0, 50.0], resolution=0.5, channels=512, num_convs=2, loss="focal")
+model = dict(type="BEVFusion", embedding=embedding, decoder=decoder, heads=dict(object=object_head, map=map_head))
