@@ -8,8 +8,8 @@ ConvFuser ([80, 256] -> 256).
 
 The input is the nuScenes keyframe in ``../shared/data/mmdet3d_demo_nuscenes_sample`` through OUR test-time
 pipeline (LoadMultiViewImages, LoadPoints, ImageAug3D, PointsRangeFilter, Voxelize, NormalizeImages,
-multimodal_collate), its info converted from the mmdetection3d info JSON by the converter of
-``tests/pipelines/test_real_nuscenes.py``. As a cross-check, the calibration and image augmentation matrix
+multimodal_collate), its info converted from the mmdetection3d info JSON by
+``nsmae.datasets.converters.nuscenes.convert_mmdet3d_info_json``. As a cross-check, the calibration and image augmentation matrix
 the pipeline produced are compared with ``bench_camera_encoder.py``'s independent loader of the same keyframe.
 
 A step is ``out = embedding(batch); out['bev'].float().square().mean().backward()`` in train mode.
@@ -31,7 +31,6 @@ and 7 GB on 2 cores).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import platform
 import sys
@@ -56,12 +55,10 @@ BRANCHES = {  # the report's rows: branch -> parts
 
 
 def _demo_infos() -> dict:
-    """Our info dict for the keyframe, from the converter in tests/pipelines/test_real_nuscenes.py."""
-    path = REPO / "tests" / "pipelines" / "test_real_nuscenes.py"
-    spec = importlib.util.spec_from_file_location("_real_nuscenes_infos", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.nuscenes_demo_infos()
+    """Our info dict for the keyframe, from mmdetection3d's info JSON by the nuScenes converter."""
+    from nsmae.datasets.converters.nuscenes import convert_mmdet3d_info_json
+
+    return convert_mmdet3d_info_json(DATA / "n015-2018-07-24-11-22-45+0800.pkl.json", data_root=DATA)
 
 
 def load_keyframe(cfg) -> dict:

@@ -253,8 +253,17 @@ def test_sibling_bases_sharing_a_key(tmp_path):
     write(tmp_path / "one.py", "model = dict(a=1)\nlr = 0.1\n")
     write(tmp_path / "two.py", "lr = 0.2\n")
     path = write(tmp_path / "child.py", "_base_ = ['one.py', 'two.py']\n")
-    with pytest.raises(ConfigError, match=r"'lr' is defined by two of its bases.*one\.py.*two\.py"):
+    with pytest.raises(ConfigError, match=r"'lr' is defined differently by two of its bases.*one\.py.*two\.py"):
         Config.fromfile(path)
+
+
+def test_one_base_reached_by_two_paths(tmp_path):
+    # a dataset base and a model base that both inherit the shared geometry (diamond inheritance)
+    write(tmp_path / "geometry.py", "voxel = [0.1, 0.1, 0.2]\n")
+    write(tmp_path / "model.py", "_base_ = ['geometry.py']\nmodel = dict(voxel=voxel)\n")
+    write(tmp_path / "data.py", "_base_ = ['geometry.py']\ndata = dict(voxel=voxel)\n")
+    cfg = Config.fromfile(write(tmp_path / "exp.py", "_base_ = ['model.py', 'data.py']\n"))
+    assert cfg.model.voxel == cfg.data.voxel == [0.1, 0.1, 0.2]
 
 
 def test_cyclic_base(tmp_path):

@@ -360,9 +360,9 @@ def _load(path: Path, chain: tuple[Path, ...]) -> tuple[dict, list[tuple[Path, s
         base_path = path.parent / entry
         values, base_sources = _load(base_path, (*chain, path))
         for key, value in values.items():
-            if key in owner:
+            if key in owner and base[key] != value:  # the same value twice: one base reached by two paths
                 raise ConfigError(
-                    f"config {path}: the key {key!r} is defined by two of its bases, {owner[key]} and "
+                    f"config {path}: the key {key!r} is defined differently by two of its bases, {owner[key]} and "
                     f"{base_path}; define it in one of them only (or in {path.name} itself)"
                 )
             owner[key] = base_path

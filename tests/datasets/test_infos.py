@@ -6,11 +6,12 @@ import copy
 import json
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from nsmae.datasets.infos import load_infos, resolve_path, validate_infos, write_infos
+from nsmae.datasets.infos import KITTI_CALIB_SHAPES, load_infos, resolve_path, validate_infos, write_infos
 from nsmae.errors import DataError
 from nsmae.structures import CLASSES, MAP_LAYERS
 
@@ -197,3 +198,165 @@ def test_resolve_path_refuses_escapes(tmp_path):
         resolve_path(root, "/etc/hosts", "infos.json", "f")
     with pytest.raises(DataError, match=r"'\.\.' components are refused"):
         resolve_path(root, "samples/../../secret.bin", "infos.json", "f")
+
+
+# ------------------------------------------------------------------------------------------------ KITTI
+# Calibration of KITTI training frame 000000 (kitti_object_3frames/training/calib/000000.txt), P0 / P2 / R0_rect /
+# Tr_velo_to_cam / Tr_imu_to_velo as the file has them.
+_P0 = [[707.0493, 0.0, 604.0814, 0.0], [0.0, 707.0493, 180.5066, 0.0], [0.0, 0.0, 1.0, 0.0]]
+_P2 = [[707.0493, 0.0, 604.0814, 45.75831], [0.0, 707.0493, 180.5066, -0.3454157], [0.0, 0.0, 1.0, 0.004981016]]
+_R0 = [[0.9999128, 0.01009263, -0.008511932], [-0.01012729, 0.9999406, -0.004037671],
+       [0.008470675, 0.004123522, 0.9999556]]
+_TR_VELO = [[0.006927964, -0.9999722, -0.002757829, -0.02457729], [-0.001162982, 0.002749836, -0.9999955, -0.06127237],
+            [0.9999753, 0.006931141, -0.001143899, -0.3321029]]
+_TR_IMU = [[0.9999976, 0.0007553071, -0.002035826, -0.8086759], [-0.0007854027, 0.9998898, -0.01482298, 0.3195559],
+           [0.002024406, 0.01482454, 0.9998881, -0.7997231]]
+
+
+def valid_kitti_infos() -> dict:
+    """Two KITTI frames as the converter writes them: a labelled one (Car, DontCare, Pedestrian; the DontCare line
+    with KITTI's -1 / -10 / -1000 fill values) and an unlabelled test frame whose calibration has only the three
+    required matrices."""
+    k = [row[:3] for row in _P2]
+    eye = _rigid()
+    samples = []
+    for i, frame in enumerate(("000000", "000007")):
+        samples.append({
+            "sample_idx": int(frame), "token": frame, "scene_token": frame, "frame_idx": 0, "timestamp": 0.0,
+            "ego2global": eye,
+            "lidar": {"path": f"training/velodyne/{frame}.bin", "num_features": 4, "lidar2ego": eye,
+                      "sensor2lidar": eye},
+            "sweeps": [],
+            "cameras": {"CAM2": {"path": f"training/image_2/{frame}.png", "width": 1242, "height": 375,
+                                 "cam_intrinsic": k, "cam2lidar": _cam2lidar_front(), "cam2ego": _cam2lidar_front(),
+                                 "timestamp": 0.0}},
+            "kitti_calib": ({"P0": _P0, "P1": _P0, "P2": _P2, "P3": _P2, "R0_rect": _R0, "Tr_velo_to_cam": _TR_VELO,
+                             "Tr_imu_to_velo": _TR_IMU} if i == 0 else
+                            {"P2": _P2, "R0_rect": _R0, "Tr_velo_to_cam": _TR_VELO}),
+        })
+    samples[0]["annos"] = {
+        "gt_boxes": [[20.3, -0.4, -0.9, 3.9, 1.6, 1.5, 0.0], [12.3, -3.0, -0.7, 0.8, 0.6, 1.8, -1.67]],
+        "gt_velocity": [[None, None], [None, None]], "gt_names": ["Car", "Pedestrian"], "gt_attrs": ["", ""],
+        "num_lidar_pts": [250, 40], "instance_ids": ["000000_0", "000000_2"],
+        "kitti": {
+            "name": ["Car", "DontCare", "Pedestrian"],
+            "truncated": [0.0, -1, 0.0],
+            "occluded": [0, -1, 1],
+            "alpha": [-1.57, -10, 0.2],
+            "bbox": [[600.0, 170.0, 700.0, 230.0], [503.89, 169.71, 590.61, 190.13], [700.0, 150.0, 730.0, 180.0]],
+            "dimensions": [[1.5, 1.6, 3.9], [-1, -1, -1], [1.8, 0.6, 0.8]],
+            "location": [[0.5, 1.7, 20.0], [-1000, -1000, -1000], [3.0, 1.6, 12.0]],
+            "rotation_y": [-1.57, -10, 0.1],
+            "difficulty": [0, -1, 1],  # 60 px visible: easy; DontCare: none; 30 px, occlusion 1: moderate
+            "box_index": [0, -1, 1],
+        },
+    }
+    return {
+        "metainfo": {"version": "1.0", "dataset": "kitti", "classes": ["Car", "Pedestrian", "Cyclist"],
+                     "map_layers": [], "point_features": ["x", "y", "z", "intensity"], "intensity_range": [0.0, 1.0],
+                     "conventions": "lidar x forward", "cameras": ["CAM2"], "split": "train", "reduced": False},
+        "data_list": samples,
+    }
+
+
+def test_valid_kitti_file_loads(tmp_path):
+    infos = load_infos(_write(tmp_path, valid_kitti_infos()))
+    assert infos["data_list"][0]["annos"]["kitti"]["box_index"] == [0, -1, 1]
+    infos["metainfo"]["reduced"] = True
+    validate_infos(infos, "k.json")
+    del infos["metainfo"]["reduced"]  # optional
+    validate_infos(infos, "k.json")
+    # an empty label file: every annos.kitti list empty
+    s = infos["data_list"][0]
+    s["annos"] = {"gt_boxes": [], "gt_velocity": [], "gt_names": [], "gt_attrs": [], "num_lidar_pts": [],
+                  "instance_ids": [], "kitti": {k: [] for k in s["annos"]["kitti"]}}
+    validate_infos(infos, "k.json")
+
+
+def _scaled(m):
+    return [[2 * v for v in row] for row in m]
+
+
+_K = "data_list.0.annos.kitti"
+_BAD_KITTI = [
+    (f"{_K}.name.1", 3, r"data_list\[0\]\.annos\.kitti\.name\[1\]: expected a non-empty string"),
+    (f"{_K}.name", _DELETE, r"data_list\[0\]\.annos\.kitti\.name is missing"),
+    (f"{_K}.truncated.0", "0", r"data_list\[0\]\.annos\.kitti\.truncated\[0\]: expected a finite number"),
+    (f"{_K}.alpha", lambda a: a[:2], r"data_list\[0\]\.annos\.kitti\.alpha: expected 3 entries .*got 2"),
+    (f"{_K}.rotation_y.2", None, r"data_list\[0\]\.annos\.kitti\.rotation_y\[2\]: expected a finite number"),
+    (f"{_K}.occluded.2", 1.0, r"data_list\[0\]\.annos\.kitti\.occluded\[2\]: expected an integer"),
+    (f"{_K}.occluded.0", True, r"data_list\[0\]\.annos\.kitti\.occluded\[0\]: expected an integer"),
+    (f"{_K}.bbox.1", [1.0, 2.0, 3.0], r"data_list\[0\]\.annos\.kitti\.bbox\[1\]: expected 4 finite numbers"),
+    (f"{_K}.dimensions.0", [1.5, 1.6, float("nan")],
+     r"data_list\[0\]\.annos\.kitti\.dimensions\[0\]: expected 3 finite numbers"),
+    (f"{_K}.location.2", [3.0, 1.6], r"data_list\[0\]\.annos\.kitti\.location\[2\]: expected 3 finite numbers"),
+    (f"{_K}.location", lambda rows: rows + [[0.0, 0.0, 0.0]], r"annos\.kitti\.location: expected 3 entries"),
+    (f"{_K}.difficulty.1", 3, r"data_list\[0\]\.annos\.kitti\.difficulty\[1\]: expected one of \[-1, 0, 1, 2\]"),
+    (f"{_K}.difficulty.0", 0.0, r"data_list\[0\]\.annos\.kitti\.difficulty\[0\]: expected an integer"),
+    (f"{_K}.difficulty", _DELETE, r"data_list\[0\]\.annos\.kitti\.difficulty is missing"),
+    (f"{_K}.box_index.2", 2, r"data_list\[0\]\.annos\.kitti\.box_index\[2\]: expected an integer in \[-1, 2\)"),
+    (f"{_K}.box_index.1", -2, r"data_list\[0\]\.annos\.kitti\.box_index\[1\]: expected an integer in \[-1, 2\)"),
+    (f"{_K}.box_index", [0, -1, 0], r"data_list\[0\]\.annos\.kitti\.box_index\[2\]: expected each row of "
+                                    r"annos\.gt_boxes named by at most one label line .*box_index\[0\]"),
+    (f"{_K}.box_index", [1, -1, 0], r"data_list\[0\]\.annos\.kitti\.name\[0\]: expected the name of "
+                                    r"annos\.gt_names\[1\] \('Pedestrian'"),
+    (_K, [], r"data_list\[0\]\.annos\.kitti: expected an object"),
+    ("data_list.0.kitti_calib.P2", lambda m: [row[:3] for row in m],
+     r"data_list\[0\]\.kitti_calib\.P2: expected a 3x4 matrix"),
+    ("data_list.0.kitti_calib.P2", lambda m: m[:2] + [[0.0, 0.0, 2.0, 0.005]],
+     r"data_list\[0\]\.kitti_calib\.P2: expected a rectified KITTI projection"),
+    ("data_list.1.kitti_calib.P2", lambda m: [[-v for v in m[0]]] + m[1:],
+     r"data_list\[1\]\.kitti_calib\.P2: expected a rectified KITTI projection .*fx, fy > 0"),
+    ("data_list.1.kitti_calib.R0_rect", _DELETE, r"data_list\[1\]\.kitti_calib\.R0_rect is missing"),
+    ("data_list.0.kitti_calib.R0_rect", _scaled, r"data_list\[0\]\.kitti_calib\.R0_rect: expected a 3x3 rotation"),
+    ("data_list.1.kitti_calib.Tr_velo_to_cam", _scaled,
+     r"data_list\[1\]\.kitti_calib\.Tr_velo_to_cam: expected a 3x4 rigid transform"),
+    ("data_list.0.kitti_calib.Tr_imu_to_velo", lambda m: m + [[0.0, 0.0, 0.0, 1.0]],
+     r"data_list\[0\]\.kitti_calib\.Tr_imu_to_velo: expected a 3x4 matrix"),
+    ("data_list.0.kitti_calib.P0", lambda m: [[m[0][0], "x", *m[0][2:]]] + m[1:],
+     r"data_list\[0\]\.kitti_calib\.P0: expected a 3x4 matrix .*element \[0\]\[1\]"),
+    ("data_list.0.kitti_calib", "calib.txt", r"data_list\[0\]\.kitti_calib: expected an object"),
+    ("metainfo.reduced", "yes", r"metainfo\.reduced: expected a boolean"),
+    ("metainfo.reduced", 1, r"metainfo\.reduced: expected a boolean"),
+]
+
+
+@pytest.mark.parametrize("path, value, match", _BAD_KITTI, ids=[f"{p}-{i}" for i, (p, _, _) in enumerate(_BAD_KITTI)])
+def test_malformed_kitti_field_is_named(tmp_path, path, value, match):
+    infos = valid_kitti_infos()
+    _set(path)(infos, value)
+    file = _write(tmp_path, infos)
+    with pytest.raises(DataError, match=match) as err:
+        load_infos(file)
+    assert str(file) in str(err.value)
+
+
+def test_kitti_calib_keys_are_the_converters():
+    from nsmae.datasets.converters.kitti import CALIB_KEYS
+
+    assert KITTI_CALIB_SHAPES == CALIB_KEYS
+
+
+def test_real_kitti_infos_validate_and_bad_fields_are_named(tmp_path):
+    """The converter's infos of the three real KITTI frames validate (write_infos checked them); broken copies
+    are refused with the real sample's JSON path."""
+    from nsmae.datasets.converters.kitti import convert_kitti
+
+    kitti = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti_object_3frames"
+    if not kitti.is_dir():
+        pytest.skip(f"shared data {kitti} is not available")
+    convert_kitti(kitti, tmp_path, progress=False)
+    infos = load_infos(tmp_path / "infos_train.json")
+    s1 = infos["data_list"][1]
+    assert s1["token"] == "000001" and len(s1["annos"]["kitti"]["name"]) == 7 and len(s1["annos"]["gt_names"]) == 2
+    assert set(s1["kitti_calib"]) == set(KITTI_CALIB_SHAPES) and infos["metainfo"]["reduced"] is False
+    bad = copy.deepcopy(infos)
+    bad["data_list"][1]["annos"]["kitti"]["box_index"][1] = 7
+    with pytest.raises(DataError, match=r"data_list\[1\]\.annos\.kitti\.box_index\[1\]: expected an integer in "
+                                         r"\[-1, 2\)"):
+        validate_infos(bad, "real.json")
+    bad = copy.deepcopy(infos)
+    bad["data_list"][2]["kitti_calib"]["Tr_velo_to_cam"] = _scaled(bad["data_list"][2]["kitti_calib"]
+                                                                   ["Tr_velo_to_cam"])
+    with pytest.raises(DataError, match=r"data_list\[2\]\.kitti_calib\.Tr_velo_to_cam: expected a 3x4 rigid"):
+        validate_infos(bad, "real.json")

@@ -3,7 +3,7 @@
 # Info files from data_tools/convert_nuscenes.py:
 #   python data_tools/convert_nuscenes.py --root data/nuscenes --version v1.0-trainval \
 #       --out data/nuscenes/nsmae_infos --max-sweeps 9
-# Shared geometry (point_cloud_range, voxel_size, image_size) comes from the paper model base.
+_base_ = ["../nuscenes_paper_geometry.py"]
 data_root = "data/nuscenes"
 num_sweeps = 9
 image_aug_train = dict(type="ImageAug3D", final_dim=image_size, resize_lim=[0.38, 0.55], bot_pct_lim=[0.0, 0.0],

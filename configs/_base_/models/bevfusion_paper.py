@@ -1,16 +1,8 @@
 # The paper's BEVFusion embedding network on nuScenes (NS-MAE appendix, "BEVFusion"; BEVFusion's
 # camera+lidar Swin-T / 0.075 m config): Swin-T on six 256 x 704 cameras + GeneralizedLSSFPN + LSS
 # (Cam2World) for e_I^PER and e_I^BEV, mean VFE + the SECOND-layout sparse encoder for e_L^BEV, ConvFuser.
-# Only `embedding` is built and pre-trained by NS-MAE; the task heads come with the detectors.
-#
-# Shared geometry, set once here and referenced below (and by the dataset / pre-train configs):
-point_cloud_range = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]  # x, y in [-54, 54] m, z in [-5, 3] m
-voxel_size = [0.075, 0.075, 0.2]  # 1440 x 1440 x 40 voxels
-image_size = [256, 704]  # (H, W) after ImageAug3D (nuScenes 1600 x 900 resized by 0.48, cropped)
-dbound = [1.0, 60.0, 0.5]  # 118 depth bins of 0.5 m (bin i covers [1 + 0.5 i, 1.5 + 0.5 i) m)
-image_stride = 8  # the neck's first (finest) map, the one LSS lifts: 32 x 88
-bev_stride = 8  # lidar voxels per BEV cell: the sparse encoder's output stride in x and y
-lss_downsample = 2  # LSS splats on cells of bev_stride / lss_downsample voxels (0.3 m), then downsamples
+# Only `embedding` is pre-trained by NS-MAE; the decoder and task heads below are initialised by fine-tuning.
+_base_ = ["../nuscenes_paper_geometry.py"]  # point_cloud_range, voxel_size, image_size, dbound, strides
 
 camera_channels = 80  # C of e_I^PER and of e_I^BEV (one height slice: zbound is a single 20 m cell)
 lidar_channels = 128  # conv_out channels of the sparse encoder

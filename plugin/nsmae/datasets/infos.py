@@ -28,6 +28,19 @@ The checks are explicit code (no jsonschema):
   for nuScenes' single-frame annotations), ``gt_names`` (each in
   ``metainfo.classes``), ``gt_attrs`` (a nuScenes attribute or ``""``),
   ``num_lidar_pts`` (ints >= 0), ``instance_ids`` (strings): all of length M.
+- ``annos.kitti`` (optional; the KITTI converter's full label): equal-length
+  lists (N label lines, ``DontCare`` included) ``name`` (strings),
+  ``truncated``, ``alpha``, ``rotation_y`` (finite numbers), ``occluded``
+  (ints), ``bbox`` (N rows of 4), ``dimensions`` and ``location`` (N rows of
+  3), ``difficulty`` (each in {-1, 0, 1, 2}) and ``box_index`` (each in
+  ``[-1, M)``, M the rows of ``gt_boxes``; a row named at most once, and
+  ``name`` there equal to that row's ``gt_names``).
+- ``kitti_calib`` (optional per-sample, KITTI): matrices by key,
+  :data:`KITTI_CALIB_SHAPES` (``P2``, ``R0_rect``, ``Tr_velo_to_cam``
+  required; ``P0``, ``P1``, ``P3``, ``Tr_imu_to_velo`` optional; other keys
+  ignored); ``P2[:, :3]`` a camera matrix as ``cam_intrinsic``; ``R0_rect`` and
+  the 3x3 blocks of the ``Tr_*`` are rotations (the tolerance below).
+- ``metainfo.reduced`` (optional, KITTI): a boolean.
 - ``map`` (optional): ``path``, ``range`` ``[x_min, y_min, x_max, y_max]``
   with ``min < max``, ``resolution`` > 0.
 - Every path: a non-empty relative string without ``..`` components.
@@ -57,7 +70,8 @@ from nsmae.errors import DataError
 from nsmae.fileio import atomic_write_json, json_safe
 from nsmae.structures import ATTRIBUTES
 
-__all__ = ["SUPPORTED_VERSIONS", "load_infos", "validate_infos", "write_infos", "resolve_path", "check_relative_path"]
+__all__ = ["SUPPORTED_VERSIONS", "KITTI_CALIB_SHAPES", "KITTI_DIFFICULTIES", "load_infos", "validate_infos",
+           "write_infos", "resolve_path", "check_relative_path"]
 
 #: Info-file format versions this code reads.
 SUPPORTED_VERSIONS = ("1.0",)
@@ -65,6 +79,14 @@ SUPPORTED_VERSIONS = ("1.0",)
 _RIGID_TOL = 1e-3
 _NUMBER_TYPES = frozenset({int, float})  # exact types: bool is not a number here
 _ATTRS = frozenset(ATTRIBUTES) | {""}
+#: ``kitti_calib`` matrices (the KITTI calib file's keys) and their shapes; the first three are required.
+KITTI_CALIB_SHAPES = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4), "P0": (3, 4), "P1": (3, 4),
+                      "P3": (3, 4), "Tr_imu_to_velo": (3, 4)}
+_KITTI_CALIB_REQUIRED = ("P2", "R0_rect", "Tr_velo_to_cam")
+#: ``annos.kitti.difficulty`` values: -1 none, 0 easy, 1 moderate, 2 hard (mmdetection3d's coding).
+KITTI_DIFFICULTIES = (-1, 0, 1, 2)
+_KITTI_ROWS = {"bbox": (4, "x1, y1, x2, y2 px"), "dimensions": (3, "h, w, l"),
+               "location": (3, "bottom centre x, y, z in the rectified camera frame")}
 
 
 def _short(value: Any, limit: int = 120) -> str:
@@ -95,6 +117,7 @@ class _Checker:
         self.file = file
         self.rigid: list[tuple[str, Any]] = []  # (json path, value) of 4x4 rigid transforms
         self.intrinsics: list[tuple[str, Any]] = []
+        self.calib: dict[str, list[tuple[str, Any]]] = {}  # kitti_calib key -> (json path, value)
 
     def fail(self, path: str, expected: str, got: str | None = None) -> None:
         tail = f", got {got}" if got is not None else ""
@@ -156,6 +179,10 @@ class _Checker:
         """Queue a 4x4 rigid transform (``rigid``) or a 3x3 intrinsic matrix for the batched check."""
         (self.rigid if rigid else self.intrinsics).append((path, value))
 
+    def calib_matrix(self, key: str, value: Any, path: str) -> None:
+        """Queue a ``kitti_calib`` matrix (shape and checks by ``key``, :data:`KITTI_CALIB_SHAPES`)."""
+        self.calib.setdefault(key, []).append((path, value))
+
     # ----------------------------------------------------------- batched matrix checks
     def _one_matrix(self, path: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
         rows, cols = shape
@@ -185,10 +212,8 @@ class _Checker:
         if self.rigid:
             m = self._stack(self.rigid, (4, 4))
             last_ok = np.abs(m[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
-            r = m[:, :3, :3]
-            ortho = np.abs(np.einsum("nji,njk->nik", r, r) - np.eye(3)).max(axis=(1, 2))
-            det = np.linalg.det(r)
-            bad = ~last_ok | (ortho > _RIGID_TOL) | (np.abs(det - 1.0) > _RIGID_TOL)
+            not_rot, ortho, det = _not_rotation(m[:, :3, :3])
+            bad = ~last_ok | not_rot
             if bad.any():
                 i = int(np.argmax(bad))
                 path, value = self.rigid[i]
@@ -198,15 +223,41 @@ class _Checker:
                                 f"(tolerance {_RIGID_TOL})",
                           f"max |R^T R - I| = {ortho[i]:.3g}, det R = {det[i]:.6g}")
         if self.intrinsics:
-            k = self._stack(self.intrinsics, (3, 3))
-            last_ok = np.abs(k[:, 2] - np.array([0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
-            focal_ok = (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0) & (k[:, 1, 0] == 0)
-            bad = ~last_ok | ~focal_ok
+            bad = _not_camera_matrix(self._stack(self.intrinsics, (3, 3)))
             if bad.any():
                 i = int(np.argmax(bad))
                 path, value = self.intrinsics[i]
                 self.fail(path, "a 3x3 camera matrix K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0",
                           _short(value))
+        for key, items in self.calib.items():
+            m = self._stack(items, KITTI_CALIB_SHAPES[key])
+            if key == "P2":  # the converter and the dataset read K = P2[:, :3] and t = K^-1 P2[:, 3]
+                bad = _not_camera_matrix(m[:, :, :3])
+                if bad.any():
+                    path, value = items[int(np.argmax(bad))]
+                    self.fail(path, "a rectified KITTI projection K [I | t] (3x4) whose K = P2[:, :3] is [[fx, s, "
+                                    "cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0", _short(value))
+            elif key == "R0_rect" or key.startswith("Tr_"):
+                bad, ortho, det = _not_rotation(m[:, :3, :3])
+                if bad.any():
+                    i = int(np.argmax(bad))
+                    what = "a 3x3 rotation" if key == "R0_rect" else "a 3x4 rigid transform [R | t]"
+                    self.fail(items[i][0], f"{what} with R^T R = I and det R = 1 (tolerance {_RIGID_TOL})",
+                              f"max |R^T R - I| = {ortho[i]:.3g}, det R = {det[i]:.6g}")
+
+
+def _not_rotation(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For (n, 3, 3) matrices: (n,) bool "not a rotation within the tolerance", max |R^T R - I| and det R."""
+    ortho = np.abs(np.einsum("nji,njk->nik", r, r) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(r)
+    return (ortho > _RIGID_TOL) | (np.abs(det - 1.0) > _RIGID_TOL), ortho, det
+
+
+def _not_camera_matrix(k: np.ndarray) -> np.ndarray:
+    """For (n, 3, 3) matrices: (n,) bool "not K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"."""
+    last_ok = np.abs(k[:, 2] - np.array([0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
+    focal_ok = (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0) & (k[:, 1, 0] == 0)
+    return ~last_ok | ~focal_ok
 
 
 _DRIVE = re.compile(r"^[A-Za-z]:")
@@ -280,6 +331,9 @@ def _check_metainfo(ck: _Checker, meta: Any) -> dict:
         ck.fail("metainfo.intensity_range", "lo < hi", _kind(rng))
     if "conventions" in meta:
         ck.string(meta["conventions"], "metainfo.conventions", nonempty=False)
+    if "reduced" in meta and not isinstance(meta["reduced"], bool):
+        ck.fail("metainfo.reduced", "a boolean (whether the point files are field-of-view crops)",
+                _kind(meta["reduced"]))
     return meta
 
 
@@ -335,6 +389,15 @@ def _check_sample(ck: _Checker, s: Any, p: str, meta: dict) -> None:
         ck.matrix(ck.get(cam, "cam2ego", f"{q}.cam2ego", "a 4x4 transform"), f"{q}.cam2ego", rigid=True)
         ck.number(ck.get(cam, "timestamp", f"{q}.timestamp", "seconds"), f"{q}.timestamp")
 
+    if "kitti_calib" in s:
+        q = f"{p}.kitti_calib"
+        calib = ck.obj(s["kitti_calib"], q)
+        for key in _KITTI_CALIB_REQUIRED:
+            rows, cols = KITTI_CALIB_SHAPES[key]
+            ck.get(calib, key, f"{q}.{key}", f"a {rows}x{cols} matrix (KITTI needs P2, R0_rect and Tr_velo_to_cam)")
+        for key in KITTI_CALIB_SHAPES:
+            if key in calib:
+                ck.calib_matrix(key, calib[key], f"{q}.{key}")
     if "annos" in s:
         _check_annos(ck, s["annos"], f"{p}.annos", meta)
     if "map" in s:
@@ -407,6 +470,78 @@ def _check_annos(ck: _Checker, annos: Any, p: str, meta: dict) -> None:
         for i, n in enumerate(npts):
             if not isinstance(n, int) or isinstance(n, bool) or n < 0:
                 ck.fail(f"{p}.num_lidar_pts[{i}]", "an integer >= 0", _kind(n))
+    if "kitti" in annos:
+        _check_kitti_anno(ck, annos["kitti"], f"{p}.kitti", names)
+
+
+def _numbers(ck: _Checker, value: list, path: str, integer: bool) -> np.ndarray:
+    """A list of finite numbers (``integer``: ints, not bools) as a float64 / int64 array; names the first bad one."""
+    arr = None
+    if set(map(type, value)) <= ({int} if integer else _NUMBER_TYPES):  # a C-level scan; loop only to name it
+        try:
+            arr = np.asarray(value, dtype=np.int64 if integer else np.float64).reshape(len(value))
+        except OverflowError:
+            arr = None
+        if arr is not None and not integer and not np.isfinite(arr).all():
+            arr = None
+    if arr is None:
+        for i, v in enumerate(value):
+            if integer:
+                ck.integer(v, f"{path}[{i}]")
+                if not -(2**63) <= v < 2**63:
+                    ck.fail(f"{path}[{i}]", "an integer within int64", _kind(v))
+            else:
+                ck.number(v, f"{path}[{i}]")
+        arr = np.asarray(value, dtype=np.int64 if integer else np.float64).reshape(len(value))  # all checked
+    return arr
+
+
+def _check_kitti_anno(ck: _Checker, kitti: Any, p: str, gt_names: list[str]) -> None:
+    """``annos.kitti``: the full KITTI label (every line of label_2, DontCare included) as parallel lists."""
+    ck.obj(kitti, p)
+    what = "one entry per label line"
+    names = ck.strings(ck.get(kitti, "name", f"{p}.name", f"the KITTI object names ({what})"), f"{p}.name",
+                       unique=False)
+    n = len(names)
+    keys = ("truncated", "occluded", "alpha", "bbox", "dimensions", "location", "rotation_y", "difficulty",
+            "box_index")
+    for key in keys:
+        value = ck.lst(ck.get(kitti, key, f"{p}.{key}", f"a list ({what})"), f"{p}.{key}", f"a list ({what})")
+        if len(value) != n:
+            ck.fail(f"{p}.{key}", f"{n} entries (one per entry of {p}.name; the annos.kitti lists have equal "
+                                  f"length)", f"{len(value)}")
+    for key in ("truncated", "alpha", "rotation_y"):
+        _numbers(ck, kitti[key], f"{p}.{key}", integer=False)
+    _numbers(ck, kitti["occluded"], f"{p}.occluded", integer=True)
+    for key, (cols, meaning) in _KITTI_ROWS.items():
+        _rows(ck, kitti[key], f"{p}.{key}", cols, False, meaning)
+    diff = _numbers(ck, kitti["difficulty"], f"{p}.difficulty", integer=True)
+    bad = np.flatnonzero(~np.isin(diff, KITTI_DIFFICULTIES))
+    if bad.size:
+        i = int(bad[0])
+        ck.fail(f"{p}.difficulty[{i}]", f"one of {list(KITTI_DIFFICULTIES)} (none, easy, moderate, hard)",
+                _kind(kitti["difficulty"][i]))
+    m = len(gt_names)
+    rows_of = f"the row of annos.gt_boxes ({m} rows) or -1"
+    index = _numbers(ck, kitti["box_index"], f"{p}.box_index", integer=True)
+    bad = np.flatnonzero((index < -1) | (index >= m))
+    if bad.size:
+        i = int(bad[0])
+        ck.fail(f"{p}.box_index[{i}]", f"an integer in [-1, {m}) ({rows_of})", _kind(kitti["box_index"][i]))
+    lines = np.flatnonzero(index >= 0)
+    used = index[lines]
+    order = np.argsort(used, kind="stable")
+    twice = np.flatnonzero(used[order][1:] == used[order][:-1])
+    if twice.size:
+        i = int(lines[order[twice[0] + 1]])
+        ck.fail(f"{p}.box_index[{i}]", f"each row of annos.gt_boxes named by at most one label line ({rows_of})",
+                f"{int(index[i])}, also named by {p}.box_index[{int(lines[order[twice[0]]])}]")
+    if lines.size:
+        differ = np.flatnonzero(np.asarray(names, dtype=object)[lines] != np.asarray(gt_names, dtype=object)[used])
+        if differ.size:
+            i = int(lines[differ[0]])
+            ck.fail(f"{p}.name[{i}]", f"the name of annos.gt_names[{int(index[i])}] ({gt_names[int(index[i])]!r}; "
+                                      f"{p}.box_index[{i}] = {int(index[i])})", _kind(names[i]))
 
 
 def validate_infos(infos: Any, file: str | os.PathLike = "<info>") -> dict:

@@ -15,6 +15,8 @@ __all__ = ["multimodal_collate"]
 
 # Variable-size per-sample values: always a list of B tensors.
 _LIST_TENSOR_KEYS = ("points", "gt_bboxes_3d", "gt_labels_3d")
+# Kept as a list of per-sample values, as they are (dicts of arrays read by the metrics).
+_LIST_KEYS = ("gt_kitti_anno", "gt_nusc_boxes")
 # Stacked along a new batch axis (every sample must have one of the same shape).
 _STACK_KEYS = (
     "cam_intrinsic", "cam2lidar", "lidar2cam", "lidar2img", "cam2ego", "img_aug_matrix", "lidar_aug_matrix",
@@ -78,6 +80,8 @@ def multimodal_collate(items: Sequence[Mapping]) -> dict:
             batch["img"] = img.permute(0, 1, 4, 2, 3).contiguous().float()  # (B, N, 3, H, W)
         elif key in _LIST_TENSOR_KEYS:
             batch[key] = [_tensor(v) for v in values]
+        elif key in _LIST_KEYS:
+            batch[key] = list(values)
         elif key in _STACK_KEYS:
             batch[key] = _stack(key, values)
         elif key == "voxels":

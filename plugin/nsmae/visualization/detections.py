@@ -109,8 +109,9 @@ def plot_detections(rec: Mapping, extent: float | None = None):
     labels = rec.get("pred_labels", np.zeros(0, np.int64))
     classes = rec["classes"]
     pts = rec.get("points", np.zeros((0, 3)))
-    if extent is None:
-        extent = float(max(10.0, np.abs(np.concatenate([gt[:, :2].ravel(), pred[:, :2].ravel(), [10.0]])).max() + 2))
+    if extent is None:  # the range the detector saw (its points are range-filtered), else the boxes'
+        seen = pts[:, :2] if len(pts) else np.concatenate([gt[:, :2], pred[:, :2]]).reshape(-1, 2)
+        extent = float(max(10.0, np.ceil(np.abs(seen).max()) + 1 if len(seen) else 10.0))
     cols = min(3, n) if n else 0
     rows = math.ceil(n / cols) if n else 0
     h, w = rec["images"][0].shape[:2] if n else (1, 1)

@@ -1,0 +1,62 @@
+"""test.py on a detector: metrics, the nuScenes submission file the metric CLI accepts, and one PNG per
+sample with the boxes drawn (--show-dir)."""
+
+import json
+from pathlib import Path
+
+import torch
+
+from nsmae import register_all_modules
+from nsmae.config import Config
+from nsmae.evaluation.nuscenes import evaluate_nuscenes
+from nsmae.registry import DATASETS, MODELS
+from nsmae.runner import Runner
+from nsmae.runner.checkpoint import atomic_torch_save
+
+REPO = Path(__file__).resolve().parents[2]
+register_all_modules()
+
+
+def test_test_py_writes_submission_and_detection_images(synthetic_root, tmp_path):
+    cfg = Config.fromfile(str(REPO / "configs" / "centerpoint" / "centerpoint-tiny_synthetic.py"))
+    for split in ("train_dataloader", "val_dataloader", "test_dataloader"):
+        cfg.merge_from_dict({f"{split}.dataset.data_root": str(synthetic_root), f"{split}.num_workers": 0})
+    cfg.merge_from_dict({"work_dir": str(tmp_path / "work")}, allow_new_keys=True)
+    cfg.merge_from_dict({"model.heads.object.test_cfg.pre_max_size": 100,
+                         "model.heads.object.test_cfg.score_threshold": 0.0})
+    torch.manual_seed(0)
+    model = MODELS.build(cfg.model)
+    ckpt = tmp_path / "ckpt.pth"
+    atomic_torch_save({"state_dict": model.state_dict()}, ckpt)
+    out, show = tmp_path / "results.json", tmp_path / "show"
+    metrics = Runner(cfg).test(ckpt, out=out, show_dir=show)
+    assert {"mAP", "NDS", "car_AP"} <= set(metrics)
+    res = json.loads(out.read_text())
+    assert res["metrics"] == metrics and len(res["predictions"]) == 2
+    sub = json.loads((tmp_path / "results_nusc.json").read_text())
+    assert set(sub) == {"meta", "results"} and len(sub["results"]) == 2
+    first = next(iter(sub["results"].values()))[0]
+    assert set(first) == {"sample_token", "translation", "size", "rotation", "velocity", "detection_name",
+                          "detection_score", "attribute_name"}
+    # the written submission scores to the same numbers through the metric on the dataset's GT
+    ds = DATASETS.build(cfg.test_dataloader.dataset)
+    gt = {"samples": {}, "results": {}}
+    for i in range(len(ds)):
+        g = ds.get_nusc_gt(i)
+        gt["samples"][g["sample_token"]] = {"ego_translation": g["ego_translation"]}
+        gt["results"][g["sample_token"]] = g["gt_nusc_boxes"]
+    again = evaluate_nuscenes(gt, sub, cfg.val_evaluator["config"])
+    assert again["NDS"] == metrics["NDS"]
+    pngs = sorted(show.glob("*.png"))
+    assert len(pngs) == 2 and all(p.stat().st_size > 10_000 for p in pngs)
+    _keep(pngs[0])
+
+
+def _keep(path: Path, where: str = "/tmp/nsmae_show") -> None:
+    """Copy a drawn image somewhere a person can open it after the run (NSMAE_KEEP_PNG=1)."""
+    import os
+    import shutil
+
+    if os.environ.get("NSMAE_KEEP_PNG"):
+        Path(where).mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, Path(where) / path.name)
