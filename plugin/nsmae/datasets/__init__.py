@@ -1,6 +1,8 @@
 """Datasets in the nsmae info format (docs/dataset_format.md) and the nuScenes box conversions.
 
-The synthetic generator lives in :mod:`nsmae.datasets.synthetic` (imported on its own).
+The synthetic generator lives in :mod:`nsmae.datasets.synthetic` and the converters of nuScenes and KITTI in
+:mod:`nsmae.datasets.converters` (imported on their own). :class:`~nsmae.datasets.mcap.McapDataset` reads robot
+logs (MCAP: ROS 1, ROS 2, Foxglove) directly.
 """
 
 from nsmae.datasets.infos import (
@@ -11,6 +13,7 @@ from nsmae.datasets.infos import (
     validate_infos,
     write_infos,
 )
+from nsmae.datasets.mcap import McapDataset
 from nsmae.datasets.multimodal import MultiModalDataset, label_subset
 from nsmae.datasets.nusc_format import (
     global_boxes_to_lidar,
@@ -29,6 +32,7 @@ __all__ = [
     "resolve_path",
     "check_relative_path",
     "MultiModalDataset",
+    "McapDataset",
     "label_subset",
     "lidar_boxes_to_global",
     "global_boxes_to_lidar",
