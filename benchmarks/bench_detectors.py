@@ -100,8 +100,8 @@ def tiny(iters: int, data: str) -> None:
         cfg = Config.fromfile(str(REPO / path))
         for split in ("train_dataloader", "val_dataloader", "test_dataloader"):
             cfg.merge_from_dict({f"{split}.dataset.data_root": data})
-        cfg.merge_from_dict({"train_cfg": dict(by_epoch=False, max_iters=iters, val_interval=iters),
-                             "checkpoint": dict(interval=iters, by_epoch=False, max_keep_ckpts=1),
+        cfg.merge_from_dict({"train_cfg": dict(_delete_=True, by_epoch=False, max_iters=iters, val_interval=iters),
+                             "checkpoint": dict(_delete_=True, interval=iters, by_epoch=False, max_keep_ckpts=1),
                              "custom_hooks": [], "log_config": dict(interval=max(1, iters // 5))})
         with tempfile.TemporaryDirectory() as tmp:
             cfg.merge_from_dict({"work_dir": tmp}, allow_new_keys=True)

@@ -25,6 +25,10 @@ def test_config_builds_and_tiny_ones_step(path, synthetic_root, tmp_path):
     dumped = tmp_path / path.name
     cfg.dump(dumped)
     assert Config.fromfile(str(dumped)).to_dict() == cfg.to_dict()
+    if "study" in path.relative_to(REPO / "configs").parts:  # a study description (data_tools/study.py)
+        for key in ("pretrain_config", "finetune_config"):
+            assert (REPO / cfg[key]).is_file(), f"{path}: {key} {cfg[key]} does not exist"
+        return
     on_embedded_data = (cfg.get("train_dataloader") or {}).get("dataset", {}).get("data_root") == "data/synthetic"
     if not on_embedded_data:
         MODELS.build(cfg.model)  # real-data (paper-size) configs: construction only

@@ -1,0 +1,12 @@
+# `make demo`: the main job end to end on a small embedded dataset in about 15 minutes on 2 CPU cores.
+# NS-MAE pre-training of the tiny BEVFusion, then fine-tuning with 10 % of the labels from scratch and from
+# the pre-trained embedding (same iterations, same labelled frames), both evaluated; one table.
+_base_ = ["./bevfusion-tiny_synthetic.py"]
+data_root = "data/synthetic"
+dataset = dict(scenes=6, frames_per_scene=6, sweeps=0, seed=0, workers=2)
+work_dir = "work_dirs/demo"
+ratios = [0.1]
+seeds = [0]
+pretrain_options = {"train_cfg.max_epochs": 20}
+finetune_iters = 150
+visualize = True  # rendered colour / depth PNGs of the pre-training, boxes drawn for every fine-tune

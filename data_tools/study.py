@@ -1,0 +1,361 @@
+#!/usr/bin/env python
+"""The label-efficient study (the paper's Table 5) and the pre-training ablation (Table 6) on one command.
+
+    python data_tools/study.py --config configs/study/bevfusion-tiny_synthetic.py \\
+        [--ratios 0.01 0.05 0.1 1.0] [--seeds 0 1 2]
+    python data_tools/study.py --config configs/study/bevfusion-tiny_synthetic.py \\
+        --ablation configs/nsmae/ablation/ --ratio 0.1 --seeds 0 1 2
+
+A study config (``configs/study/*.py``) names the pre-training config, the fine-tuning config (the same
+detector), the dataset (generated with ``data_tools/create_synthetic.py`` when it is missing), the
+schedules and the metrics to report:
+
+- study mode: per seed, NS-MAE pre-training once, then for every label ratio the detector is fine-tuned
+  twice with the SAME iterations, labelled subset (``label_ratio``, ``label_seed`` = seed: nested subsets) and
+  seed: from scratch and from the exported NS-MAE embedding (``load_from``).
+- ablation mode: every pre-training config in the folder (A1 ... default of Table 6) is pre-trained and
+  fine-tuned at one ratio, next to the baseline (no pre-training).
+
+Every run is its own work dir under the study's ``work_dir`` (``pretrain_<name>_s<seed>``,
+``finetune_<init>_r<ratio>_s<seed>``) and is a ``train.py`` subprocess. A finished run leaves
+``done.json`` (its final metrics, written atomically) and is never repeated; an interrupted one resumes from
+its ``latest.pth``: run the same command again and the study continues where it stopped.
+
+Outputs in the work dir: ``study.json`` (every run's metrics and the mean / standard deviation over seeds),
+``study.md`` (the table) and ``study.png`` (metrics against the label ratio, scratch vs NS-MAE, error bars
+over seeds); ``ablation.json`` / ``ablation.md`` in ablation mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "plugin"))
+
+from nsmae.config import Config  # noqa: E402
+from nsmae.errors import ConfigError, NsmaeError  # noqa: E402
+from nsmae.fileio import atomic_write_json, atomic_write_text  # noqa: E402
+
+_REQUIRED = ("pretrain_config", "finetune_config", "data_root", "work_dir")
+
+
+# ------------------------------------------------------------------------------------------ config
+def load_study(path: str) -> Config:
+    cfg = Config.fromfile(path)
+    missing = [k for k in _REQUIRED if k not in cfg]
+    if missing:
+        raise ConfigError(f"study config {path}: missing {missing}; it needs {list(_REQUIRED)} (see "
+                          f"configs/study/bevfusion-tiny_synthetic.py)")
+    cfg.setdefault("ratios", [0.01, 0.05, 0.1, 1.0])
+    cfg.setdefault("seeds", [0, 1, 2])
+    cfg.setdefault("pretrain_options", {})
+    cfg.setdefault("finetune_options", {})
+    cfg.setdefault("finetune_iters", 300)
+    cfg.setdefault("metrics", ["mAP", "NDS"])
+    cfg.setdefault("pretrain_metrics", [])
+    cfg.setdefault("dataset", None)
+    return cfg
+
+
+def _fmt_ratio(r: float) -> str:
+    return f"{r:g}"
+
+
+def _options(d: dict) -> list[str]:
+    return [f"{k}={v!r}" for k, v in d.items()]
+
+
+def _data_options(cfg: Config, prefix_keys=("train_dataloader", "val_dataloader", "test_dataloader")) -> dict:
+    return {f"{k}.dataset.data_root": str(cfg.data_root) for k in prefix_keys}
+
+
+# ------------------------------------------------------------------------------------------ runs
+class Study:
+    def __init__(self, cfg: Config, dry_run: bool = False):
+        self.cfg = cfg
+        self.root = Path(cfg.work_dir)
+        self.dry_run = dry_run
+        self.python = sys.executable
+
+    def ensure_dataset(self) -> None:
+        root = Path(self.cfg.data_root)
+        if (root / "infos_train.json").is_file() and (root / "infos_val.json").is_file():
+            return
+        spec = self.cfg.dataset
+        if not spec:
+            raise ConfigError(f"study: {root}/infos_train.json does not exist and the study config has no "
+                              f"'dataset' entry to generate it")
+        args = [self.python, str(REPO / "data_tools" / "create_synthetic.py"), "--out", str(root)]
+        for k, v in spec.items():
+            flag = f"--{k.replace('_', '-')}"
+            if isinstance(v, bool):
+                args += [flag] if v else []
+            else:
+                args += [flag] + ([str(x) for x in v] if isinstance(v, (list, tuple)) else [str(v)])
+        print(f"study: generating the dataset in {root}", flush=True)
+        self._call(args, root.parent / f".{root.name}.generate.log")
+
+    def _call(self, args: list[str], log: Path | None = None) -> None:
+        if self.dry_run:
+            print("  $ " + " ".join(args))
+            return
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        r = subprocess.run(args, cwd=REPO, env=env)
+        if r.returncode != 0:
+            raise NsmaeError(f"study: the command failed with exit code {r.returncode}: {' '.join(args)}")
+
+    def run_train(self, name: str, config: str, options: dict, seed: int, load_from: str | None = None) -> dict:
+        """One training run in its own work dir; returns its final metrics (done.json), resuming if needed."""
+        work = self.root / name
+        done = work / "done.json"
+        if done.is_file():
+            return json.loads(done.read_text())["metrics"]
+        args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
+                "--allow-new-keys"]
+        if (work / "latest.pth").is_file():
+            args.append("--resume")
+        if load_from:
+            args += ["--load-from", load_from]
+        opts = _options(options)
+        if opts:
+            args += ["--cfg-options", *opts]
+        print(f"study: run {name}" + (" (resuming)" if "--resume" in args else ""), flush=True)
+        t0 = time.time()
+        self._call(args)
+        if self.dry_run:
+            return {}
+        metrics = _last_val_metrics(work)
+        atomic_write_json(done, {"name": name, "config": config, "seed": seed, "load_from": load_from,
+                                 "options": options, "metrics": metrics, "seconds": round(time.time() - t0, 1)})
+        return metrics
+
+    def pretrain(self, name: str, config: str, seed: int) -> tuple[str, dict]:
+        """Pre-train (once per seed) and export the embedding; returns (embedding path, metrics)."""
+        run = f"pretrain_{name}_s{seed}"
+        options = dict(_data_options(self.cfg, ("train_dataloader", "val_dataloader")), **self.cfg.pretrain_options)
+        metrics = self.run_train(run, config, options, seed)
+        emb = self.root / run / "embedding.pth"
+        if not emb.is_file():
+            self._call([self.python, str(REPO / "data_tools" / "export_embedding.py"),
+                        str(self.root / run / "latest.pth"), str(emb)])
+        renders = self.root / run / "renders"
+        if self.cfg.get("visualize") and not (renders / "done").exists():
+            self._call([self.python, str(REPO / "data_tools" / "visualize_render.py"), config,
+                        str(self.root / run / "latest.pth"), "--index", "0", "--out", str(renders),
+                        "--cfg-options", f"val_dataloader.dataset.data_root={str(self.cfg.data_root)!r}"])
+            if not self.dry_run:
+                (renders / "done").write_text("ok\n")
+        return str(emb), metrics
+
+    def finetune(self, init: str, ratio: float, seed: int, load_from: str | None, tag: str = "") -> dict:
+        n = int(self.cfg.finetune_iters)
+        options = dict(_data_options(self.cfg), **{
+            "train_dataloader.dataset.label_ratio": float(ratio),
+            "train_dataloader.dataset.label_seed": int(seed),
+            "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": n, "val_interval": n},
+            "checkpoint": {"_delete_": True, "interval": max(1, n // 4), "by_epoch": False, "max_keep_ckpts": 1},
+        }, **self.cfg.finetune_options)
+        name = f"finetune_{init}{tag}_r{_fmt_ratio(ratio)}_s{seed}"
+        metrics = self.run_train(name, self.cfg.finetune_config, options, seed, load_from)
+        show = self.root / name / "show"
+        if self.cfg.get("visualize") and not (show / "done").exists():  # boxes on cameras and BEV, per val sample
+            self._call([self.python, str(REPO / "test.py"), self.cfg.finetune_config,
+                        str(self.root / name / "latest.pth"), "--show-dir", str(show), "--out",
+                        str(self.root / name / "results.json"), "--cfg-options",
+                        f"test_dataloader.dataset.data_root={str(self.cfg.data_root)!r}"])
+            if not self.dry_run:
+                (show / "done").write_text("ok\n")
+        return metrics
+
+
+def _last_val_metrics(work: Path) -> dict:
+    rows = []
+    for f in sorted(work.glob("*.log.json")):
+        rows += [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+    vals = [r for r in rows if r.get("mode") == "val"]
+    if not vals:
+        raise NsmaeError(f"study: {work} has no validation metrics in its *.log.json (did the run validate?)")
+    return {k: v for k, v in vals[-1].items() if isinstance(v, (int, float)) and k not in ("epoch", "step", "iter")}
+
+
+# ------------------------------------------------------------------------------------------ tables
+def _mean_std(values: list[float]) -> dict:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0}
+    return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "n": len(v)}
+
+
+def _cell(s: dict, scale: float = 100.0) -> str:
+    if not s["n"]:
+        return "-"
+    return f"{s['mean'] * scale:.1f}" + (f" ± {s['std'] * scale:.1f}" if s["n"] > 1 else "")
+
+
+def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
+    cfg = st.cfg
+    runs: dict[str, dict] = {}
+    pre_metrics: dict[int, dict] = {}
+    for seed in seeds:
+        emb, pre_metrics[seed] = st.pretrain("nsmae", cfg.pretrain_config, seed)
+        for ratio in ratios:
+            runs[f"scratch_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("scratch", ratio, seed, None)
+            runs[f"nsmae_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("nsmae", ratio, seed, emb)
+    if st.dry_run:
+        return
+    summary = {}
+    for ratio in ratios:
+        r = _fmt_ratio(ratio)
+        summary[r] = {init: {m: _mean_std([runs[f"{init}_r{r}_s{s}"].get(m) for s in seeds]) for m in cfg.metrics}
+                      for init in ("scratch", "nsmae")}
+    pre = {m: _mean_std([pre_metrics[s].get(m) for s in seeds]) for m in cfg.pretrain_metrics}
+    out = {"config": cfg.filename, "ratios": ratios, "seeds": seeds, "finetune_iters": cfg.finetune_iters,
+           "runs": runs, "pretrain": {str(s): pre_metrics[s] for s in seeds}, "summary": summary,
+           "pretrain_summary": pre}
+    atomic_write_json(st.root / "study.json", out, indent=2)
+    lines = [f"# Label-efficient study: {Path(cfg.filename).name}", "",
+             f"{len(seeds)} seed(s) {seeds}; every fine-tune {cfg.finetune_iters} iterations; metrics x 100, "
+             f"mean ± std over seeds.", ""]
+    head = "| labels | " + " | ".join(f"{m} scratch | {m} NS-MAE | Δ" for m in cfg.metrics) + " |"
+    lines += [head, "|" + " --- |" * (1 + 3 * len(cfg.metrics))]
+    for ratio in ratios:
+        r = _fmt_ratio(ratio)
+        cells = []
+        for m in cfg.metrics:
+            a, b = summary[r]["scratch"][m], summary[r]["nsmae"][m]
+            cells += [_cell(a), _cell(b), f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"]
+        lines.append(f"| {ratio * 100:g} % | " + " | ".join(cells) + " |")
+    if pre:
+        lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
+                  + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]
+    atomic_write_text(st.root / "study.md", "\n".join(lines) + "\n")
+    _plot(st.root / "study.png", ratios, summary, cfg.metrics)
+    print("\n".join(lines))
+    print(f"\nstudy: study.json, study.md and study.png written to {st.root}/")
+
+
+def _plot(path: Path, ratios: list[float], summary: dict, metrics: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from nsmae.fileio import atomic_open
+
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
+    xs = [r * 100 for r in ratios]
+    for ax, m in zip(axes[0], metrics):
+        for init, style in (("scratch", "o--"), ("nsmae", "s-")):
+            mean = [summary[_fmt_ratio(r)][init][m]["mean"] for r in ratios]
+            std = [summary[_fmt_ratio(r)][init][m]["std"] for r in ratios]
+            ax.errorbar(xs, mean, yerr=std, fmt=style, capsize=3, label="from scratch" if init == "scratch"
+                        else "NS-MAE pre-trained")
+        ax.set_xscale("log")
+        ax.set_xlabel("labelled training samples [%]")
+        ax.set_title(m)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
+    plt.close(fig)
+
+
+_ROWS = [  # Table 6's rows: (row, pre-train config file name prefix)
+    ("A1", "a1_"), ("A2", "a2_"), ("B1", "b1_"), ("B2", "b2_"), ("B3", "b3_"), ("B4", "b4_"), ("default", "default"),
+]
+
+
+def _flags(config: str) -> dict:
+    """Masking / colour / D^PER / D^BEV of a pre-train config, read from its model."""
+    m = Config.fromfile(config).model
+    maskers = {k: v for k, v in (m.get("maskers") or {}).items() if v}
+    losses = {k for k, v in (m.get("losses") or {}).items() if v}
+    return {"masking": bool(maskers), "color": "color" in losses, "depth_per": "depth_per" in losses,
+            "depth_bev": "depth_bev" in losses}
+
+
+def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> None:
+    cfg = st.cfg
+    files = sorted(Path(folder).glob("*.py"))
+    rows = []
+    for row, prefix in _ROWS:
+        match = [f for f in files if f.name.startswith(prefix)]
+        if match:
+            rows.append((row, str(match[0])))
+    if not rows:
+        raise ConfigError(f"study --ablation: no pre-train configs named a1_*, a2_*, b1_* ... default* in {folder}")
+    results: dict[str, dict] = {"baseline": {}}
+    for seed in seeds:
+        results["baseline"][seed] = st.finetune("scratch", ratio, seed, None)
+        for row, path in rows:
+            emb, _ = st.pretrain(row, path, seed)
+            results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb, tag=f"-{row}")
+    if st.dry_run:
+        return
+    table = {row: {m: _mean_std([results[row][s].get(m) for s in seeds]) for m in cfg.metrics} for row in results}
+    flags = {row: _flags(path) for row, path in rows}
+    flags["baseline"] = {"masking": False, "color": False, "depth_per": False, "depth_bev": False}
+    atomic_write_json(st.root / "ablation.json", {"ratio": ratio, "seeds": seeds, "rows": table, "flags": flags,
+                                                  "runs": {r: {str(s): v for s, v in d.items()}
+                                                           for r, d in results.items()}}, indent=2)
+    tick = lambda b: "✓" if b else ""  # noqa: E731
+    lines = [f"# Ablation (Table 6 layout), {ratio * 100:g} % labels, seeds {seeds}, metrics x 100", "",
+             "| row | masking | colour | D^PER | D^BEV | " + " | ".join(cfg.metrics) + " |",
+             "|" + " --- |" * (5 + len(cfg.metrics))]
+    for row in ["baseline"] + [r for r, _ in rows]:
+        f = flags[row]
+        lines.append(f"| {row} | {tick(f['masking'])} | {tick(f['color'])} | {tick(f['depth_per'])} | "
+                     f"{tick(f['depth_bev'])} | " + " | ".join(_cell(table[row][m]) for m in cfg.metrics) + " |")
+    atomic_write_text(st.root / "ablation.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"\nstudy: ablation.json and ablation.md written to {st.root}/")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="study config (configs/study/*.py)")
+    p.add_argument("--ratios", type=float, nargs="+", help="label ratios (default: the config's)")
+    p.add_argument("--seeds", type=int, nargs="+", help="seeds (default: the config's)")
+    p.add_argument("--ablation", metavar="DIR", help="run the Table 6 ablation over the pre-train configs in DIR")
+    p.add_argument("--ratio", type=float, default=0.1, help="label ratio of the ablation")
+    p.add_argument("--work-dir", help="override the study's work_dir")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    args = p.parse_args(argv)
+    try:
+        cfg = load_study(args.config)
+        if args.work_dir:
+            cfg.work_dir = args.work_dir
+        ratios = [float(r) for r in (args.ratios or cfg.ratios)]
+        bad = [r for r in ratios if not 0 < r <= 1]
+        if bad:
+            raise ConfigError(f"study: label ratios must be in (0, 1], got {bad}")
+        seeds = [int(s) for s in (args.seeds or cfg.seeds)]
+        st = Study(cfg, dry_run=args.dry_run)
+        Path(cfg.work_dir).mkdir(parents=True, exist_ok=True)
+        st.ensure_dataset()
+        if args.ablation:
+            ablation_mode(st, args.ablation, args.ratio, seeds)
+        else:
+            study_mode(st, ratios, seeds)
+    except NsmaeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: run the same command again to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
