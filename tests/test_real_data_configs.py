@@ -153,3 +153,21 @@ def test_collate_keeps_kitti_gt_per_sample(kitti_cfg):
     assert isinstance(batch["gt_kitti_anno"], list) and len(batch["gt_kitti_anno"]) == 2
     for got, it in zip(batch["gt_kitti_anno"], items):
         assert got["name"].tolist() == it["gt_kitti_anno"]["name"].tolist()
+
+
+def test_vff_second_nsmae_pretrain_steps_on_kitti(kitti_cfg):
+    """The VFF-SECOND NS-MAE pre-train config: masked image + voxels -> VoxelImageFusion -> BEV depth render,
+    one step at full KITTI size with a finite, non-zero BEV depth loss and gradients into the image backbone."""
+    cfg = Config.fromfile(str(REPO / "configs" / "nsmae" / "nsmae_vff-second_pretrain_kitti.py"))
+    for split in ("train_dataloader", "val_dataloader"):
+        cfg.merge_from_dict({f"{split}.dataset": kitti_cfg[split]["dataset"].to_dict()
+                             if hasattr(kitti_cfg[split]["dataset"], "to_dict") else kitti_cfg[split]["dataset"]})
+    torch.manual_seed(0)
+    model = MODELS.build(cfg.model).train()
+    ds = DATASETS.build(copy.deepcopy(cfg.train_dataloader.dataset))
+    batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([ds[1]])
+    out = model.loss(batch)
+    assert set(k for k in out if k.startswith("loss")) == {"loss_depth_bev"}
+    assert torch.isfinite(out["loss_depth_bev"]) and out["loss_depth_bev"] > 0
+    out["loss_depth_bev"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.embedding.img_backbone.parameters())
