@@ -9,14 +9,12 @@ PIP := $(PY) -m pip
 # The CPU wheel: a plain `torch` would pull a multi-GB CUDA build.
 TORCH_SPEC := torch==2.13.0
 STAMP := $(VENV)/.installed
-# The main job on the embedded default: generate the procedural driving dataset,
-# NS-MAE pre-train the tiny BEVFusion-like embedding, evaluate, look at the renders.
-DEMO_DATA ?= data/synthetic
-DEMO_CONFIG ?= configs/nsmae/nsmae_bevfusion-tiny_pretrain_synthetic.py
+# The main job on the embedded default (configs/study/demo.py): generate the procedural driving dataset,
+# NS-MAE pre-train the tiny BEVFusion, fine-tune it with 10 % of the labels from scratch and from the
+# pre-trained embedding, evaluate both, draw the renders, boxes and learning curves, print one table.
+DEMO_STUDY ?= configs/study/demo.py
 DEMO_WORK_DIR ?= work_dirs/demo
-DEMO_EPOCHS ?= 20
-DEMO_SCENES ?= 6
-DEMO_FRAMES ?= 6
+DEMO_DATA ?= data/synthetic
 PYTEST_ARGS ?=
 
 .PHONY: setup demo toy-demo test test-slow bench lint clean system-deps
@@ -38,23 +36,14 @@ $(STAMP): pyproject.toml | system-deps
 	$(PY) -c "import torch, numpy, cv2, open3d, mcap, tqdm, matplotlib; print('environment ready: torch', torch.__version__)"
 	@touch $(STAMP)
 
-$(DEMO_DATA)/infos_train.json: | setup
-	$(PY) data_tools/create_synthetic.py --out $(DEMO_DATA) --scenes $(DEMO_SCENES) \
-		--frames-per-scene $(DEMO_FRAMES) --sweeps 0 --seed 0 --workers 2
-
-demo: setup $(DEMO_DATA)/infos_train.json
-	$(PY) train.py $(DEMO_CONFIG) --work-dir $(DEMO_WORK_DIR) \
-		--cfg-options train_cfg.max_epochs=$(DEMO_EPOCHS) \
-		train_dataloader.dataset.data_root=$(DEMO_DATA) val_dataloader.dataset.data_root=$(DEMO_DATA)
-	$(PY) test.py $(DEMO_CONFIG) $(DEMO_WORK_DIR)/latest.pth --out $(DEMO_WORK_DIR)/results.json \
-		--cfg-options val_dataloader.dataset.data_root=$(DEMO_DATA)
-	$(PY) data_tools/export_embedding.py $(DEMO_WORK_DIR)/latest.pth $(DEMO_WORK_DIR)/embedding.pth
-	$(PY) data_tools/visualize_render.py $(DEMO_CONFIG) $(DEMO_WORK_DIR)/latest.pth --index 0 \
-		--out $(DEMO_WORK_DIR)/renders --cfg-options val_dataloader.dataset.data_root=$(DEMO_DATA)
+demo: setup
+	$(PY) data_tools/study.py --config $(DEMO_STUDY)
 	$(PY) data_tools/visualize_dataset.py --infos $(DEMO_DATA)/infos_val.json --index 0 \
 		--out $(DEMO_WORK_DIR)/dataset_panel.png
-	@echo "demo: dataset in $(DEMO_DATA)/; config, logs, checkpoints, learning_curves.png, results.json,"
-	@echo "      embedding.pth (for fine-tuning), renders/ and dataset_panel.png in $(DEMO_WORK_DIR)/"
+	@echo "demo: dataset in $(DEMO_DATA)/; in $(DEMO_WORK_DIR)/: study.md (the table), study.json, study.png,"
+	@echo "      pretrain_nsmae_s0/ (NS-MAE run: learning_curves.png, renders/, embedding.pth),"
+	@echo "      finetune_{scratch,nsmae}_r0.1_s0/ (learning_curves.png, show/ boxes, results_nusc.json),"
+	@echo "      dataset_panel.png"
 
 toy-demo: setup
 	$(PY) train.py examples/toy_regression/toy_regression_cfg.py --work-dir work_dirs/toy_demo

@@ -72,7 +72,8 @@ def _fmt_ratio(r: float) -> str:
 
 
 def _options(d: dict) -> list[str]:
-    return [f"{k}={v!r}" for k, v in d.items()]
+    """``--cfg-options`` words: strings as they are (a str-typed key takes the raw text), the rest as literals."""
+    return [f"{k}={v}" if isinstance(v, str) else f"{k}={v!r}" for k, v in d.items()]
 
 
 def _data_options(cfg: Config, prefix_keys=("train_dataloader", "val_dataloader", "test_dataloader")) -> dict:
@@ -152,7 +153,7 @@ class Study:
         if self.cfg.get("visualize") and not (renders / "done").exists():
             self._call([self.python, str(REPO / "data_tools" / "visualize_render.py"), config,
                         str(self.root / run / "latest.pth"), "--index", "0", "--out", str(renders),
-                        "--cfg-options", f"val_dataloader.dataset.data_root={str(self.cfg.data_root)!r}"])
+                        "--cfg-options", f"val_dataloader.dataset.data_root={self.cfg.data_root}"])
             if not self.dry_run:
                 (renders / "done").write_text("ok\n")
         return str(emb), metrics
@@ -172,7 +173,7 @@ class Study:
             self._call([self.python, str(REPO / "test.py"), self.cfg.finetune_config,
                         str(self.root / name / "latest.pth"), "--show-dir", str(show), "--out",
                         str(self.root / name / "results.json"), "--cfg-options",
-                        f"test_dataloader.dataset.data_root={str(self.cfg.data_root)!r}"])
+                        f"test_dataloader.dataset.data_root={self.cfg.data_root}"])
             if not self.dry_run:
                 (show / "done").write_text("ok\n")
         return metrics
