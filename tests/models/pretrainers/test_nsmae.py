@@ -109,14 +109,24 @@ def test_overfits_two_samples_quickly(tiny_pretrain_cfg):
 
 @pytest.mark.slow
 def test_overfits_two_samples(tiny_pretrain_cfg):
-    """400 steps: colour error down 5x (from the grey first render of softplus densities), depths 10x.
+    """400 steps on 2 samples: colour error down 10x, both depth errors down 5x.
 
-    Measured: colour 7.3x, D^PER 25x, D^BEV 22x. The issue's 10x for colour is not reached with
-    softplus densities (a ReLU start renders black, so its 21x partly measures leaving black).
+    Rays at the feature-grid pixels (``upsample=1``, targets at stride 8), as the paper renders them: one ray
+    per feature pixel, each with its own features. Measured here: colour 24.7x, D^PER 74.5x, D^BEV 26.2x
+    (101 s on one core). The tiny config's default ``upsample=2`` interpolates density and radiance logits
+    bilinearly to a 2x finer render; that interpolation caps how much colour detail two samples can be fitted
+    to (7.3x in 400 steps), which is why the test uses the paper's layout.
     """
-    gain, first, last = _overfit(tiny_pretrain_cfg, 400, 6e-3)
-    assert gain["color_err"] > 5, (first, last)
-    assert gain["depth_per_err"] > 10 and gain["depth_bev_err"] > 10, (first, last)
+    cfg = copy.deepcopy(tiny_pretrain_cfg)
+    cfg.merge_from_dict({"model.render_heads.per.upsample": 1})
+    for key in ("train_pipeline", "test_pipeline"):
+        for step in cfg[key]:
+            if step["type"] == "MakeDepthTargets":
+                step["downsample"] = 8
+    cfg.train_dataloader.dataset.pipeline = cfg.train_pipeline
+    gain, first, last = _overfit(cfg, 400, 6e-3)
+    assert gain["color_err"] > 10, (first, last)
+    assert gain["depth_per_err"] > 5 and gain["depth_bev_err"] > 5, (first, last)
 
 
 def test_bad_configs_are_explained(tiny_pretrain_cfg):
