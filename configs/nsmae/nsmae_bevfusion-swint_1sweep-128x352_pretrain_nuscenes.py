@@ -26,7 +26,7 @@ test_pipeline = [_at_this_size(s) for s in test_pipeline]
 model = dict(
     detector=dict(embedding=dict(view_transform=dict(
         image_size=image_size, feature_size=[image_size[0] // image_stride, image_size[1] // image_stride]))),
-    maskers=dict(img=dict(patch_size=4), voxel=dict(type="VoxelMasker", ratio=0.9)),
+    maskers=dict(img=dict(patch_size=4), voxel=dict(_delete_=True, type="VoxelMasker", ratio=0.9)),
 )
 train_dataloader = dict(dataset=dict(pipeline=train_pipeline))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline))

@@ -1,6 +1,6 @@
 # NS-MAE pre-training of the paper's BEVFusion embedding on nuScenes (SPEC.md sections 2-4, the paper's
 # default row): 50 % of 8 x 8 image patches masked (one learnable token, independent masks per image),
-# 90 % of the non-empty voxels dropped; colour (p=2, weight 1e4), perspective depth and BEV depth (p=1,
+# non-empty voxels dropped range-aware (9 sweeps); colour (p=2, weight 1e4), perspective depth and BEV depth (p=1,
 # weight 1e-2) rendered through the LSS depth bins and 40 height bins and supervised. Data: the converter's
 # infos (configs/_base_/datasets/nuscenes_paper.py; 9 sweeps, 256 x 704 cameras).
 _base_ = ["../_base_/models/bevfusion_paper.py", "../_base_/datasets/nuscenes_paper.py",
@@ -12,7 +12,8 @@ model = dict(
     detector=model,
     maskers=dict(
         img=dict(type="ImagePatchMasker", patch_size=8, ratio=0.5),
-        voxel=dict(type="VoxelMasker", ratio=0.9),
+        # 9 sweeps: range-aware voxel masking (Voxel-MAE's bins: 90 % within 30 m, 70 % to 50 m, 50 % beyond)
+        voxel=dict(type="RangeAwareVoxelMasker", point_cloud_range=point_cloud_range, voxel_size=voxel_size),
     ),
     render_heads=dict(
         per=dict(type="PerspectiveRenderHead", in_channels=camera_channels, hidden_channels=camera_channels,
@@ -29,3 +30,4 @@ model = dict(
 train_dataloader = dict(batch_size=2)
 val_evaluator = dict(type="DepthMetric", views=["per", "bev"], zero_target_views=["bev"])
 checkpoint = dict(interval=1, max_keep_ckpts=3, save_best="per/RMSE", rule="less")
+early_stopping = dict(monitor="per/RMSE", rule="less", patience=5)  # the paper's early stopping

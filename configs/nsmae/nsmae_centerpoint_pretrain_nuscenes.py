@@ -10,3 +10,4 @@ model = dict(
 )
 val_evaluator = dict(views=["bev"])
 checkpoint = dict(save_best="bev/RMSE")
+early_stopping = dict(monitor="bev/RMSE")

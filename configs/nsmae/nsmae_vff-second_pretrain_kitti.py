@@ -22,3 +22,5 @@ model = dict(
 val_evaluator = dict(_delete_=True, type="DepthMetric", views=["bev"], zero_target_views=["bev"])
 test_evaluator = val_evaluator
 checkpoint = dict(interval=1, max_keep_ckpts=3, save_best="bev/RMSE", rule="less")
+early_stopping = dict(monitor="bev/RMSE", rule="less", patience=5)
+train_dataloader = dict(batch_size=2)  # 8 GPUs x 2 = the paper's batch 16
