@@ -8,5 +8,5 @@ work_dir = "work_dirs/demo"
 ratios = [0.1]
 seeds = [0]
 pretrain_options = {"train_cfg.max_epochs": 8}
-finetune_iters = 150
+finetune_iters = 120
 visualize = True  # rendered colour / depth PNGs of the pre-training, boxes drawn for every fine-tune

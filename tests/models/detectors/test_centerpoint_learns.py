@@ -3,7 +3,8 @@
 The pillar CenterPoint tiny config, trained for 400 iterations (batch 4) on a freshly generated 10-scene
 dataset and scored with the nuScenes definition on its two held-out scenes. The full run
 (``configs/centerpoint/centerpoint-pillar-tiny_synthetic.py`` on 240 frames, 18 epochs, about 20 minutes)
-reaches a car AP of about 0.8; this shorter run must clear the bound below, measured with margin.
+reaches a car AP of 0.83; this shorter run measured 0.61 (AP@0.5/1/2/4 m 0.24/0.59/0.78/0.83, 6 min 16 s
+for the whole test on 2 cores) and must clear 0.35.
 """
 
 import json
@@ -34,4 +35,4 @@ def test_pillar_centerpoint_learns_cars(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rows = [json.loads(x) for f in work.glob("*.log.json") for x in f.read_text().splitlines()]
     val = [x for x in rows if x.get("mode") == "val"][-1]
-    assert val["car_AP"] > 0.2, val
+    assert val["car_AP"] > 0.35, val
