@@ -82,7 +82,7 @@ def paper(steps: int) -> None:
         if s:
             fwd.append(t1 - t0)
             bwd.append(t2 - t1)
-        det = {k: round(float(v), 3) for k, v in losses.items() if not k.startswith("loss_seg")}
+        det = {k: round(float(v.detach()), 3) for k, v in losses.items() if not k.startswith("loss_seg")}
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
     print(f"  forward (loss) {min(fwd):.1f} s, backward {min(bwd):.1f} s, step {min(f + b for f, b in zip(fwd, bwd)):.1f}"
           f" s (min of {steps}); RSS after build {rss_built:.1f} GB, peak {_peak_rss_gb():.1f} GB")
