@@ -28,22 +28,8 @@ from nsmae.datasets import MultiModalDataset  # noqa: E402
 from nsmae.errors import NsmaeError  # noqa: E402
 from nsmae.fileio import atomic_open  # noqa: E402
 from nsmae.pipelines import project_to_images  # noqa: E402
-from nsmae.structures import CLASSES, MAP_LAYERS  # noqa: E402
-
-_LAYER_COLOURS = {"drivable_area": (0.55, 0.55, 0.55), "ped_crossing": (0.9, 0.6, 0.1), "walkway": (0.2, 0.6, 0.9),
-                  "stop_line": (0.9, 0.1, 0.1), "carpark_area": (0.6, 0.3, 0.8), "divider": (1.0, 0.9, 0.0)}
-# the 12 edges of a box as pairs of corner indices (corners: bottom 0-3, top 4-7, counter-clockwise)
-_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """Corners (M, 8, 3) of boxes (M, >= 7) ``(x, y, z, dx, dy, dz, yaw)``; corners 0 and 1 are at the front."""
-    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
-    sy = np.array([-1, 1, 1, -1, -1, 1, 1, -1]) * 0.5
-    sz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * 0.5
-    lx, ly, lz = boxes[:, 3:4] * sx, boxes[:, 4:5] * sy, boxes[:, 5:6] * sz  # (M, 8) each
-    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])
-    return np.stack([boxes[:, 0:1] + c * lx - s * ly, boxes[:, 1:2] + s * lx + c * ly, boxes[:, 2:3] + lz], axis=-1)
+from nsmae.structures import CLASSES, MAP_LAYERS, box_corners  # noqa: E402
+from nsmae.visualization.detections import _EDGES, _LAYER_COLOURS  # noqa: E402
 
 
 def _class_colours(labels: np.ndarray) -> np.ndarray:

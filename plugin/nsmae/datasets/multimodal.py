@@ -215,12 +215,10 @@ class MultiModalDataset(Dataset):
         if self.with_nusc_gt and self.with_labels:
             res["gt_nusc_boxes"] = self._nusc_boxes(s, res["lidar2ego"], res["ego2global"])
         if "kitti_calib" in s:  # KITTI: the label frame (rectified camera 0) and P2, for KITTI-form predictions
-            calib = s["kitti_calib"]
-            r0, tr, p2 = np.eye(4), np.eye(4), np.eye(4)
-            r0[:3, :3] = _f64(calib["R0_rect"]).reshape(3, 3)
-            tr[:3] = _f64(calib["Tr_velo_to_cam"]).reshape(3, 4)
-            p2[:3] = _f64(calib["P2"]).reshape(3, 4)
-            res["kitti_lidar2rect"], res["kitti_P2"] = r0 @ tr, p2
+            from nsmae.datasets.converters.kitti import kitti_camera_geometry
+
+            geo = kitti_camera_geometry(s["kitti_calib"], f"{p}.kitti_calib")
+            res["kitti_lidar2rect"], res["kitti_P2"] = geo["lidar2rect"], geo["P2"]
         if self.with_labels and "kitti" in s.get("annos", {}):
             from nsmae.datasets.converters.kitti import kitti_anno_from_info
 

@@ -26,6 +26,8 @@ masks of targets are named ``*_valid`` and mean "this target exists".
 
 import math
 
+import numpy as np
+
 #: The ten nuScenes detection classes; a box's label is its index here.
 CLASSES = (
     "car", "truck", "construction_vehicle", "bus", "trailer",
@@ -45,9 +47,24 @@ KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
 NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 
+def box_corners(boxes):
+    """Corners (M, 8, 3) of (M, >= 7) boxes ``(x, y, z, dx, dy, dz, yaw)`` (NumPy, float64).
+
+    Corners 0-3 are the bottom face counter-clockwise, 4-7 the top face above them; corners 0 and 1 are at
+    the front (+dx / 2 along the heading).
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, np.asarray(boxes).shape[-1] if np.asarray(boxes).size else 7)
+    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
+    sy = np.array([-1, 1, 1, -1, -1, 1, 1, -1]) * 0.5
+    sz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * 0.5
+    lx, ly, lz = boxes[:, 3:4] * sx, boxes[:, 4:5] * sy, boxes[:, 5:6] * sz  # (M, 8) each
+    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])
+    return np.stack([boxes[:, 0:1] + c * lx - s * ly, boxes[:, 1:2] + s * lx + c * ly, boxes[:, 2:3] + lz], axis=-1)
+
+
 def wrap_angle(yaw):
     """Wrap angles (float, NumPy array or tensor) to [-pi, pi)."""
     return (yaw + math.pi) % (2 * math.pi) - math.pi
 
 
-__all__ = ["CLASSES", "MAP_LAYERS", "ATTRIBUTES", "KITTI_CLASSES", "NUSCENES_CAMERAS", "wrap_angle"]
+__all__ = ["CLASSES", "MAP_LAYERS", "ATTRIBUTES", "KITTI_CLASSES", "NUSCENES_CAMERAS", "box_corners", "wrap_angle"]

@@ -55,9 +55,9 @@ import numpy as np
 from nsmae.datasets.infos import write_infos
 from nsmae.datasets.synthetic.sensors import points_in_boxes
 from nsmae.errors import DataError
-from nsmae.evaluation.kitti import kitti_to_nsmae_boxes, read_kitti_label
+from nsmae.evaluation.kitti import kitti_to_nsmae_boxes, lidar_to_kitti_camera_boxes, read_kitti_label
 from nsmae.fileio import atomic_open
-from nsmae.structures import KITTI_CLASSES, wrap_angle
+from nsmae.structures import KITTI_CLASSES
 
 __all__ = [
     "CALIB_KEYS",
@@ -155,7 +155,8 @@ def kitti_camera_geometry(calib: dict[str, np.ndarray], where: str = "<calib>") 
         ``T(K^-1 P2[:, 3]) @ R0_rect @ Tr_velo_to_cam`` (lidar -> camera 2, OpenCV axes) and
         ``cam2lidar`` its inverse; ``lidar2img`` (4, 4) ``K4 @ lidar2cam`` (equal to
         ``P2 @ R0_rect @ Tr_velo_to_cam`` padded to 4x4); ``rect2lidar`` (4, 4)
-        ``inv(R0_rect @ Tr_velo_to_cam)``: rectified camera-0 frame (label boxes) -> lidar.
+        ``inv(R0_rect @ Tr_velo_to_cam)``: rectified camera-0 frame (label boxes) -> lidar, and
+        ``lidar2rect`` its inverse; ``P2`` (4, 4) the padded projection of that frame.
 
     Raises:
         DataError when ``P2`` is not of the form ``K [I | t]`` with ``K[2] = [0, 0, 1]``,
@@ -177,6 +178,8 @@ def kitti_camera_geometry(calib: dict[str, np.ndarray], where: str = "<calib>") 
         "cam2lidar": np.linalg.inv(lidar2cam),
         "lidar2img": _homogeneous(k) @ lidar2cam,
         "rect2lidar": np.linalg.inv(velo2rect),
+        "lidar2rect": velo2rect,  # the frame of the label locations
+        "P2": _homogeneous(p2),  # 4x4: rectified camera 0 -> image_2 pixels
     }
 
 
@@ -204,27 +207,6 @@ def kitti_camera_to_lidar_boxes(location: np.ndarray, dimensions: np.ndarray, ro
     boxes[:, :3] = location @ t[:3, :3].T + t[:3, 3]
     boxes[:, 2] += dimensions[:, 0] / 2
     return boxes
-
-
-def lidar_to_kitti_camera_boxes(boxes: np.ndarray, rect2lidar: np.ndarray
-                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse of :func:`kitti_camera_to_lidar_boxes` (for writing predictions as ``label_2`` files).
-
-    Args:
-        boxes: (N, >=7) lidar-frame boxes ``(x, y, z, dx, dy, dz, yaw, ...)``.
-        rect2lidar: (4, 4) rectified camera-0 frame -> lidar.
-
-    Returns:
-        (N, 3) bottom-centre ``location`` in the rectified camera frame, (N, 3)
-        ``dimensions`` (h, w, l) and (N,) ``rotation_y`` wrapped to [-pi, pi).
-    """
-    boxes = np.asarray(boxes, np.float64).reshape(len(boxes), -1)
-    bottom = boxes[:, :3].copy()
-    bottom[:, 2] -= boxes[:, 5] / 2
-    lidar2rect = np.linalg.inv(np.asarray(rect2lidar, np.float64))
-    location = bottom @ lidar2rect[:3, :3].T + lidar2rect[:3, 3]
-    dims = boxes[:, [5, 4, 3]]
-    return location, dims, wrap_angle(-boxes[:, 6] - np.pi / 2)
 
 
 def kitti_difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) -> np.ndarray:

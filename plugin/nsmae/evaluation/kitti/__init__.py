@@ -64,6 +64,7 @@ from nsmae.evaluation.base import BaseMetric
 from nsmae.fileio import atomic_write_json, atomic_write_text
 from nsmae.ops.box_iou import box_iou_3d, box_overlap_bev
 from nsmae.registry import METRICS
+from nsmae.structures import box_corners
 
 __all__ = [
     "DIFFICULTIES",
@@ -74,6 +75,7 @@ __all__ = [
     "format_table",
     "kitti_to_nsmae_boxes",
     "lidar_boxes_to_kitti_anno",
+    "lidar_to_kitti_camera_boxes",
     "main",
     "nsmae_to_kitti_boxes",
     "read_kitti_label",
@@ -316,14 +318,28 @@ def nsmae_to_kitti_boxes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     return location, np.stack([dz, dy, dx], axis=1), _wrap(-yaw - np.pi / 2)
 
 
-def _box_corners(boxes: np.ndarray) -> np.ndarray:
-    """(N, 8, 3) corners of (N, >=7) nsmae boxes (geometric centre, yaw about +z)."""
-    signs = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
-    local = signs[None] * boxes[:, None, 3:6]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    x = local[..., 0] * c - local[..., 1] * s
-    y = local[..., 0] * s + local[..., 1] * c
-    return np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]
+def lidar_to_kitti_camera_boxes(boxes: np.ndarray, rect2lidar: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lidar-frame boxes -> KITTI label fields, the inverse of the KITTI converter's boxes.
+
+    The convention of mmdetection3d and OpenPCDet: the bottom centre is mapped through the calibration,
+    the box stays upright along lidar z and ``rotation_y = -yaw - pi/2``, so a converted label comes back
+    exactly.
+
+    Args:
+        boxes: (N, >=7) lidar-frame boxes ``(x, y, z, dx, dy, dz, yaw, ...)``.
+        rect2lidar: (4, 4) rectified camera-0 frame -> lidar.
+
+    Returns:
+        (N, 3) bottom-centre ``location`` in the rectified camera frame, (N, 3)
+        ``dimensions`` (h, w, l) and (N,) ``rotation_y`` wrapped to [-pi, pi).
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(len(boxes), -1)
+    bottom = boxes[:, :3].copy()
+    bottom[:, 2] -= boxes[:, 5] / 2
+    lidar2rect = np.linalg.inv(np.asarray(rect2lidar, np.float64))
+    location = bottom @ lidar2rect[:3, :3].T + lidar2rect[:3, 3]
+    return location, boxes[:, [5, 4, 3]], _wrap(-boxes[:, 6] - np.pi / 2)
 
 
 def lidar_boxes_to_kitti_anno(
@@ -361,15 +377,9 @@ def lidar_boxes_to_kitti_anno(
     if len(boxes) and (labels.min() < 0 or labels.max() >= len(classes)):
         raise DataError(f"lidar_boxes_to_kitti_anno: labels {sorted(set(labels.tolist()))} out of range for "
                         f"classes {list(classes)}")
-    # The KITTI converter's convention (mmdetection3d's and OpenPCDet's): the bottom centre is mapped
-    # through the calibration, the box stays upright along lidar z and yaw = -rotation_y - pi/2, so a
-    # converted label comes back exactly.
     centre = boxes[:, :3] @ t[:3, :3].T + t[:3, 3]
-    bottom = boxes[:, :3] - np.stack([np.zeros(len(boxes)), np.zeros(len(boxes)), boxes[:, 5] / 2], axis=1)
-    location = bottom @ t[:3, :3].T + t[:3, 3]
-    dimensions = boxes[:, [5, 4, 3]]
-    rotation_y = _wrap(-boxes[:, 6] - np.pi / 2)
-    corners = _box_corners(boxes) @ (p @ t)[:3, :3].T + (p @ t)[:3, 3]  # (K, 8, 3) homogeneous pixels
+    location, dimensions, rotation_y = lidar_to_kitti_camera_boxes(boxes, np.linalg.inv(t))
+    corners = box_corners(boxes) @ (p @ t)[:3, :3].T + (p @ t)[:3, 3]  # (K, 8, 3) homogeneous pixels
     front = corners[..., 2] > 1e-3
     u = np.where(front, corners[..., 0] / np.where(front, corners[..., 2], 1.0), np.nan)
     v = np.where(front, corners[..., 1] / np.where(front, corners[..., 2], 1.0), np.nan)

@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from nsmae.errors import ConfigError, DataError
-from nsmae.models.heads.gaussian import draw_gaussians, gaussian_radius
+from nsmae.models.heads.gaussian import draw_gaussians, gaussian_focal_loss, gaussian_radius
 from nsmae.models.norm import build_norm
 from nsmae.ops.nms import circle_nms, nms_rotated_bev
 from nsmae.registry import MODELS
@@ -64,25 +64,6 @@ _TEST_DEFAULTS = dict(
 )
 #: mmdet3d's clip_sigmoid bounds and GaussianFocalLoss epsilon.
 _CLIP = 1e-4
-_FOCAL_EPS = 1e-12
-
-
-def gaussian_focal_loss(pred: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0) -> Tensor:
-    """Element-wise CenterNet focal loss on Gaussian targets (mmdet's ``gaussian_focal_loss``, unreduced).
-
-    ``-log(p) (1 - p)^alpha`` where ``target == 1``, plus ``-log(1 - p) p^alpha (1 - target)^gamma`` everywhere.
-
-    Args:
-        pred: probabilities in (0, 1) (any shape).
-        target: Gaussian targets in [0, 1], same shape.
-    Returns:
-        the loss of each element, same shape.
-    """
-    pos = target.eq(1).to(pred.dtype)
-    neg_weight = (1 - target).pow(gamma)
-    pos_loss = -(pred + _FOCAL_EPS).log() * (1 - pred).pow(alpha) * pos
-    neg_loss = -(1 - pred + _FOCAL_EPS).log() * pred.pow(alpha) * neg_weight
-    return pos_loss + neg_loss
 
 
 def _gather_cells(maps: Tensor, cell: Tensor) -> Tensor:

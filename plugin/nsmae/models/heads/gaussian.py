@@ -16,7 +16,26 @@ import torch
 
 from nsmae.typing import Tensor
 
-__all__ = ["gaussian_radius", "draw_gaussians"]
+__all__ = ["gaussian_radius", "draw_gaussians", "gaussian_focal_loss"]
+
+
+def gaussian_focal_loss(pred: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0,
+                        eps: float = 1e-12) -> Tensor:
+    """Element-wise CenterNet / CornerNet focal loss on Gaussian targets (mmdet's ``gaussian_focal_loss``, unreduced).
+
+    ``-log(p) (1 - p)^alpha`` where ``target == 1``, plus ``-log(1 - p) p^alpha (1 - target)^gamma`` everywhere.
+
+    Args:
+        pred: probabilities in (0, 1) (any shape).
+        target: Gaussian targets in [0, 1], same shape.
+    Returns:
+        the loss of each element, same shape.
+    """
+    pos = target.eq(1).to(pred.dtype)
+    neg_weight = (1 - target).pow(gamma)
+    pos_loss = -(pred + eps).log() * (1 - pred).pow(alpha) * pos
+    neg_loss = -(1 - pred + eps).log() * pred.pow(alpha) * neg_weight
+    return pos_loss + neg_loss
 
 
 def gaussian_radius(height: Tensor, width: Tensor, min_overlap: float = 0.5) -> Tensor:

@@ -54,7 +54,7 @@ from torch import nn
 
 from nsmae.errors import ConfigError, DataError, NonFiniteLossError
 from nsmae.models.heads.bev_seg_head import sigmoid_focal_loss
-from nsmae.models.heads.gaussian import draw_gaussians, gaussian_radius
+from nsmae.models.heads.gaussian import draw_gaussians, gaussian_focal_loss, gaussian_radius
 from nsmae.ops.assignment import linear_sum_assignment
 from nsmae.ops.box_iou import box_iou_3d, box_iou_rotated_bev
 from nsmae.registry import MODELS
@@ -98,20 +98,6 @@ def _merge(defaults: Mapping, given: Mapping | None, what: str) -> dict:
         else:
             out[key] = value
     return out
-
-
-def gaussian_focal_loss(prob: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0,
-                        eps: float = 1e-12) -> Tensor:
-    """Element-wise Gaussian focal loss of CornerNet / CenterPoint (mmdet's ``GaussianFocalLoss``).
-
-    ``-log(p) (1 - p)^alpha`` where the target is exactly 1, ``-log(1 - p) p^alpha (1 - t)^gamma``
-    elsewhere; ``prob`` are probabilities (already clipped away from 0 and 1).
-    """
-    pos = target.eq(1).to(prob.dtype)
-    neg = (1 - target).pow(gamma)
-    pos_loss = -(prob + eps).log() * (1 - prob).pow(alpha) * pos
-    neg_loss = -(1 - prob + eps).log() * prob.pow(alpha) * neg
-    return pos_loss + neg_loss
 
 
 def focal_match_cost(cls_logits: Tensor, gt_labels: Tensor, alpha: float = 0.25, gamma: float = 2.0,
