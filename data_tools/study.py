@@ -118,9 +118,24 @@ class Study:
     def run_train(self, name: str, config: str, options: dict, seed: int, load_from: str | None = None) -> dict:
         """One training run in its own work dir; returns its final metrics (done.json), resuming if needed."""
         work = self.root / name
+        if self.dry_run:
+            return self._run_train_locked(work, name, config, options, seed, load_from)
+        work.mkdir(parents=True, exist_ok=True)
+        with _RunLock(work, name):
+            return self._run_train_locked(work, name, config, options, seed, load_from)
+
+    def _run_train_locked(self, work: Path, name: str, config: str, options: dict, seed: int,
+                          load_from: str | None) -> dict:
         done = work / "done.json"
         if done.is_file():
-            return json.loads(done.read_text())["metrics"]
+            rec = json.loads(done.read_text())
+            want = {"config": config, "seed": seed, "load_from": load_from, "options": options}
+            got = {k: rec.get(k) for k in want}
+            if json.loads(json.dumps(want)) != got:  # a finished run of other settings is not this run's result
+                diff = {k: (got[k], want[k]) for k in want if json.loads(json.dumps(want[k])) != got[k]}
+                raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
+                                  f"asked); move {work} away or pass another --work-dir")
+            return rec["metrics"]
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
                 "--allow-new-keys"]
         if (work / "latest.pth").is_file():
@@ -177,6 +192,49 @@ class Study:
             if not self.dry_run:
                 (show / "done").write_text("ok\n")
         return metrics
+
+
+class _RunLock:
+    """One process per run: a second study process on the same work dir (another seed, the ablation) waits
+    for a run the first one is training instead of training it twice; a lock left by a dead process is taken."""
+
+    def __init__(self, work: Path, name: str, poll_s: float = 10.0):
+        self.path, self.name, self.poll_s = work / ".running", name, poll_s
+
+    def __enter__(self) -> _RunLock:
+        told = False
+        while True:
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.path.read_text().strip() or "0")
+                except (OSError, ValueError):
+                    pid = 0
+                if pid <= 0 or not _alive(pid):
+                    self.path.unlink(missing_ok=True)
+                    continue
+                if not told:
+                    print(f"study: {self.name} is being trained by process {pid}; waiting for it", flush=True)
+                    told = True
+                time.sleep(self.poll_s)
+                continue
+            os.write(fd, str(os.getpid()).encode())
+            os.close(fd)
+            return self
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _last_val_metrics(work: Path) -> dict:
@@ -286,6 +344,14 @@ def _flags(config: str) -> dict:
             "depth_bev": "depth_bev" in losses}
 
 
+def _same_config(a: str, b: str) -> bool:
+    """Whether two config files resolve to the same settings (the ablation's default row is the study's pre-training)."""
+    da, db = Config.fromfile(a).to_dict(), Config.fromfile(b).to_dict()
+    for d in (da, db):
+        d.pop("filename", None)
+    return da == db
+
+
 def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> None:
     cfg = st.cfg
     files = sorted(Path(folder).glob("*.py"))
@@ -300,6 +366,10 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> Non
     for seed in seeds:
         results["baseline"][seed] = st.finetune("scratch", ratio, seed, None)
         for row, path in rows:
+            if row == "default" and _same_config(path, cfg.pretrain_config):  # the study's own runs
+                emb, _ = st.pretrain("nsmae", cfg.pretrain_config, seed)
+                results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb)
+                continue
             emb, _ = st.pretrain(row, path, seed)
             results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb, tag=f"-{row}")
     if st.dry_run:
@@ -343,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"study: label ratios must be in (0, 1], got {bad}")
         seeds = [int(s) for s in (args.seeds or cfg.seeds)]
         st = Study(cfg, dry_run=args.dry_run)
-        Path(cfg.work_dir).mkdir(parents=True, exist_ok=True)
+        if not args.dry_run:  # a dry run writes nothing
+            Path(cfg.work_dir).mkdir(parents=True, exist_ok=True)
         st.ensure_dataset()
         if args.ablation:
             ablation_mode(st, args.ablation, args.ratio, seeds)

@@ -71,3 +71,66 @@ def test_bad_study_config_is_one_line(tmp_path):
     bad.write_text("pretrain_config = 'x.py'\n")
     r = _run(["--config", str(bad)])
     assert r.returncode == 2 and "missing" in r.stderr and "finetune_config" in r.stderr
+
+
+def test_a_finished_run_of_other_settings_is_refused_not_reused(tmp_path, synthetic_root):
+    cfg = _study_cfg(tmp_path, synthetic_root)
+    work = tmp_path / "study" / "pretrain_nsmae_s0"
+    work.mkdir(parents=True)
+    # a run finished with 8 epochs; the study now asks for 1: its metrics must not be reported as this study's
+    (work / "done.json").write_text(json.dumps({
+        "name": "pretrain_nsmae_s0", "config": "configs/nsmae/nsmae_centerpoint-tiny_pretrain_synthetic.py",
+        "seed": 0, "load_from": None, "metrics": {"bev/RMSE": 0.1},
+        "options": {"train_cfg.max_epochs": 8}}))
+    r = _run(["--config", str(cfg)])
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "other settings" in r.stderr and "pretrain_nsmae_s0" in r.stderr and "max_epochs" in r.stderr
+    assert not (tmp_path / "study" / "study.json").exists()
+
+
+def _study_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("nsmae_study_tool", STUDY)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_run_lock_waits_for_a_live_holder_and_takes_a_dead_ones(tmp_path):
+    import os
+    import threading
+    import time
+
+    study = _study_module()
+    lock = tmp_path / ".running"
+    lock.write_text("999999999")  # no such process: a lock left by a killed study is taken at once
+    with study._RunLock(tmp_path, "run", poll_s=0.05):
+        assert lock.read_text() == str(os.getpid())
+    assert not lock.exists()
+    lock.write_text(str(os.getpid()))  # a live holder: wait until it lets go
+    released = []
+
+    def release():
+        time.sleep(0.3)
+        released.append(time.monotonic())
+        lock.unlink()
+
+    threading.Thread(target=release).start()
+    with study._RunLock(tmp_path, "run", poll_s=0.05):
+        entered = time.monotonic()
+    assert released and entered >= released[0]
+
+
+def test_ablation_default_row_is_the_studys_own_pretraining(tmp_path):
+    study = _study_module()
+    base = "configs/nsmae/nsmae_bevfusion-tiny_pretrain_synthetic.py"
+    assert study._same_config(str(REPO / "configs/nsmae/ablation/default_mask_color-depth-per-bev.py"), str(REPO / base))
+    assert not study._same_config(str(REPO / "configs/nsmae/ablation/a1_nomask_color.py"), str(REPO / base))
+    r = _run(["--config", "configs/study/bevfusion-tiny_synthetic.py", "--ablation", "configs/nsmae/ablation/",
+              "--seeds", "0", "--work-dir", str(tmp_path / "never-written"), "--dry-run"])
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "never-written").exists()
+    runs = [line.split("run ")[1] for line in r.stdout.splitlines() if line.startswith("study: run ")]
+    assert runs[0] == "finetune_scratch_r0.1_s0" and runs[-2:] == ["pretrain_nsmae_s0", "finetune_nsmae_r0.1_s0"]
+    assert len(runs) == 1 + 2 * 7 and not any("default" in r for r in runs)
