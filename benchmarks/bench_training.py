@@ -95,11 +95,15 @@ def child(config: str, size: str, data: str, warmup: int, iters: int, threads: i
             from bench_paper_configs import real_frames
 
             root, ann = real_frames(Path(tmp))[cfg.train_dataloader.dataset.data_root]
-            cfg.merge_from_dict({"train_dataloader.dataset.data_root": str(root),
-                                 "train_dataloader.dataset.ann_file": str(ann), "train_dataloader.batch_size": 1,
-                                 "train_dataloader.num_workers": 0})
+            cfg.merge_from_dict({"train_dataloader.batch_size": 1, "train_dataloader.num_workers": 0})
+            for split in ("train_dataloader", "val_dataloader"):  # val is built by the runner, never run here
+                if cfg.get(split):
+                    cfg.merge_from_dict({f"{split}.dataset.data_root": str(root),
+                                         f"{split}.dataset.ann_file": str(ann)})
         else:
-            cfg.merge_from_dict({"train_dataloader.dataset.data_root": data})
+            for split in ("train_dataloader", "val_dataloader"):
+                if cfg.get(split):
+                    cfg.merge_from_dict({f"{split}.dataset.data_root": data})
         cfg.merge_from_dict({
             "train_cfg": dict(_delete_=True, by_epoch=False, max_iters=n, val_interval=10 * n),
             "checkpoint": dict(_delete_=True, interval=10 * n, by_epoch=False, max_keep_ckpts=1),
@@ -154,14 +158,14 @@ def main(argv=None) -> int:
                 continue
             res = dict(json.loads(line[-1][len("RESULT "):]), size=size, kind=kind, name=name, config=config)
             rows.append(res)
-            print(f"{size} {kind} {name}: {res['samples_per_s']:.2f} samples/s ({res['s_per_iter']:.2f} s/iter at "
+            print(f"{size} {kind} {name}: {res['samples_per_s']:.3g} samples/s ({res['s_per_iter']:.2f} s/iter at "
                   f"batch {res['batch']}), peak RSS {res['peak_rss_gb']:.1f} GB", flush=True)
     lines = ["", "| size | job | model | device | params (M) | batch | s / iter | samples / s | peak RSS (GB) | "
              "peak GPU (GB) |", "|" + " --- |" * 10]
     for r in rows:
         gpu = "-" if r["gpu_peak_gb"] is None else f"{r['gpu_peak_gb']:.1f}"
         lines.append(f"| {r['size']} | {r['kind']} | {r['name']} | {r['device']} | {r['params_m']:.2f} | "
-                     f"{r['batch']} | {r['s_per_iter']:.2f} | {r['samples_per_s']:.2f} | {r['peak_rss_gb']:.1f} | "
+                     f"{r['batch']} | {r['s_per_iter']:.2f} | {r['samples_per_s']:.3g} | {r['peak_rss_gb']:.1f} | "
                      f"{gpu} |")
     for size in args.sizes:
         pre = [r for r in rows if r["size"] == size and r["kind"] == "pre-train"]

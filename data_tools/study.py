@@ -247,6 +247,20 @@ def _last_val_metrics(work: Path) -> dict:
     return {k: v for k, v in vals[-1].items() if isinstance(v, (int, float)) and k not in ("epoch", "step", "iter")}
 
 
+def _final_train_loss(work: Path) -> float | None:
+    """Mean summed training loss over the last quarter of the run's logged iterations: how well the run fits its
+    labelled frames, beside the val metrics (how well it generalises)."""
+    rows = []
+    for f in sorted(work.glob("*.log.json")):
+        rows += [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+    train = [r for r in rows if r.get("mode") == "train" and isinstance(r.get("loss"), (int, float))]
+    if not train:
+        return None
+    last = max(r.get("step", 0) for r in train)
+    tail = [r["loss"] for r in train if r.get("step", 0) >= 0.75 * last]
+    return float(np.mean(tail))
+
+
 # ------------------------------------------------------------------------------------------ tables
 def _mean_std(values: list[float]) -> dict:
     v = [x for x in values if x is not None and math.isfinite(x)]
@@ -272,10 +286,13 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
             runs[f"nsmae_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("nsmae", ratio, seed, emb)
     if st.dry_run:
         return
+    for key, metrics in runs.items():
+        metrics.setdefault("train_loss", _final_train_loss(st.root / f"finetune_{key}"))
     summary = {}
     for ratio in ratios:
         r = _fmt_ratio(ratio)
-        summary[r] = {init: {m: _mean_std([runs[f"{init}_r{r}_s{s}"].get(m) for s in seeds]) for m in cfg.metrics}
+        summary[r] = {init: {m: _mean_std([runs[f"{init}_r{r}_s{s}"].get(m) for s in seeds])
+                             for m in [*cfg.metrics, "train_loss"]}
                       for init in ("scratch", "nsmae")}
     pre = {m: _mean_std([pre_metrics[s].get(m) for s in seeds]) for m in cfg.pretrain_metrics}
     out = {"config": cfg.filename, "ratios": ratios, "seeds": seeds, "finetune_iters": cfg.finetune_iters,
@@ -294,6 +311,11 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
             a, b = summary[r]["scratch"][m], summary[r]["nsmae"][m]
             cells += [_cell(a), _cell(b), f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"]
         lines.append(f"| {ratio * 100:g} % | " + " | ".join(cells) + " |")
+    lines += ["", "Final training loss (summed loss terms, last quarter of each fine-tune: how well it fits its "
+              "labelled frames):", "", "| labels | scratch | NS-MAE |", "| --- | --- | --- |"]
+    for ratio in ratios:
+        a, b = (summary[_fmt_ratio(ratio)][init]["train_loss"] for init in ("scratch", "nsmae"))
+        lines.append(f"| {ratio * 100:g} % | {_cell(a, 1.0)} | {_cell(b, 1.0)} |")
     if pre:
         lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
                   + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]
