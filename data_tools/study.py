@@ -131,11 +131,14 @@ class Study:
             rec = json.loads(done.read_text())
             want = {"config": config, "seed": seed, "load_from": load_from, "options": options}
             got = {k: rec.get(k) for k in want}
+            if got["load_from"] and load_from:  # a study dir may be moved: the run it starts from is what counts
+                got["load_from"], want["load_from"] = (str(Path(*Path(x).parts[-2:])) for x in (got["load_from"],
+                                                                                               load_from))
             if json.loads(json.dumps(want)) != got:  # a finished run of other settings is not this run's result
                 diff = {k: (got[k], want[k]) for k in want if json.loads(json.dumps(want[k])) != got[k]}
                 raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
                                   f"asked); move {work} away or pass another --work-dir")
-            return rec["metrics"]
+            return dict(rec["metrics"], train_loss=_final_train_loss(work))
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
                 "--allow-new-keys"]
         if (work / "latest.pth").is_file():
@@ -153,7 +156,7 @@ class Study:
         metrics = _last_val_metrics(work)
         atomic_write_json(done, {"name": name, "config": config, "seed": seed, "load_from": load_from,
                                  "options": options, "metrics": metrics, "seconds": round(time.time() - t0, 1)})
-        return metrics
+        return dict(metrics, train_loss=_final_train_loss(work))
 
     def pretrain(self, name: str, config: str, seed: int) -> tuple[str, dict]:
         """Pre-train (once per seed) and export the embedding; returns (embedding path, metrics)."""
@@ -286,8 +289,6 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
             runs[f"nsmae_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("nsmae", ratio, seed, emb)
     if st.dry_run:
         return
-    for key, metrics in runs.items():
-        metrics.setdefault("train_loss", _final_train_loss(st.root / f"finetune_{key}"))
     summary = {}
     for ratio in ratios:
         r = _fmt_ratio(ratio)
@@ -320,7 +321,7 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
         lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
                   + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]
     atomic_write_text(st.root / "study.md", "\n".join(lines) + "\n")
-    _plot(st.root / "study.png", ratios, summary, cfg.metrics)
+    _plot(st.root / "study.png", ratios, summary, [*cfg.metrics, "train_loss"])
     print("\n".join(lines))
     print(f"\nstudy: study.json, study.md and study.png written to {st.root}/")
 
@@ -343,7 +344,7 @@ def _plot(path: Path, ratios: list[float], summary: dict, metrics: list[str]) ->
                         else "NS-MAE pre-trained")
         ax.set_xscale("log")
         ax.set_xlabel("labelled training samples [%]")
-        ax.set_title(m)
+        ax.set_title("final training loss" if m == "train_loss" else m)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
@@ -396,7 +397,8 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> Non
             results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb, tag=f"-{row}")
     if st.dry_run:
         return
-    table = {row: {m: _mean_std([results[row][s].get(m) for s in seeds]) for m in cfg.metrics} for row in results}
+    table = {row: {m: _mean_std([results[row][s].get(m) for s in seeds]) for m in [*cfg.metrics, "train_loss"]}
+             for row in results}
     flags = {row: _flags(path) for row, path in rows}
     flags["baseline"] = {"masking": False, "color": False, "depth_per": False, "depth_bev": False}
     atomic_write_json(st.root / "ablation.json", {"ratio": ratio, "seeds": seeds, "rows": table, "flags": flags,
@@ -404,12 +406,13 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> Non
                                                            for r, d in results.items()}}, indent=2)
     tick = lambda b: "✓" if b else ""  # noqa: E731
     lines = [f"# Ablation (Table 6 layout), {ratio * 100:g} % labels, seeds {seeds}, metrics x 100", "",
-             "| row | masking | colour | D^PER | D^BEV | " + " | ".join(cfg.metrics) + " |",
-             "|" + " --- |" * (5 + len(cfg.metrics))]
+             "| row | masking | colour | D^PER | D^BEV | " + " | ".join(cfg.metrics) + " | final train loss |",
+             "|" + " --- |" * (6 + len(cfg.metrics))]
     for row in ["baseline"] + [r for r, _ in rows]:
         f = flags[row]
         lines.append(f"| {row} | {tick(f['masking'])} | {tick(f['color'])} | {tick(f['depth_per'])} | "
-                     f"{tick(f['depth_bev'])} | " + " | ".join(_cell(table[row][m]) for m in cfg.metrics) + " |")
+                     f"{tick(f['depth_bev'])} | " + " | ".join(_cell(table[row][m]) for m in cfg.metrics)
+                     + f" | {_cell(table[row]['train_loss'], 1.0)} |")
     atomic_write_text(st.root / "ablation.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nstudy: ablation.json and ablation.md written to {st.root}/")
