@@ -11,7 +11,8 @@ Cases (side by side in one run, same machine):
 
 - ``tiny``: NS-MAE pre-training of the tiny BEVFusion (``nsmae_bevfusion-tiny_pretrain_synthetic.py``) and the
   fine-tuning of the tiny detectors (BEVFusion camera + lidar, CenterPoint pillars, BEVDet camera-only) on the
-  embedded synthetic dataset (``--data``, generated when missing), their configs' batch size (2);
+  embedded synthetic dataset (``--data``, default ``data/synthetic_bench``, 12 frames generated when missing),
+  their configs' batch size (2; the pillar CenterPoint 4);
 - ``paper``: NS-MAE pre-training of the paper's BEVFusion (Swin-T, 6 x 256 x 704, 0.075 m voxels, 9 sweeps) and
   the fine-tuning of the same detector with TransFusion head, on the real nuScenes keyframe of
   ``../shared/data`` (converted as ``bench_paper_configs.py`` does), batch 1 (the paper: 4 per GPU).
@@ -132,7 +133,8 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=None, help="timed iterations (default: tiny 20, paper 2)")
     p.add_argument("--warmup", type=int, default=None, help="untimed first iterations (default: tiny 3, paper 1)")
     p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
-    p.add_argument("--data", default="data/synthetic", help="synthetic dataset root for the tiny cases")
+    p.add_argument("--data", default="data/synthetic_bench", help="synthetic dataset root for the tiny cases "
+                   "(generated there when missing: 2 scenes x 6 frames)")
     p.add_argument("--json", help="also write the rows to this JSON file")
     p.add_argument("--child", nargs=6, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -140,6 +142,11 @@ def main(argv=None) -> int:
         config, size, data, warmup, iters, threads = args.child
         print("RESULT " + json.dumps(child(config, size, data, int(warmup), int(iters), int(threads))), flush=True)
         return 0
+    from bench_paper_configs import NUSC
+
+    if "paper" in args.sizes and not NUSC.is_dir():
+        print(f"bench_training: {NUSC} is not available: the paper-size cases are skipped", flush=True)
+        args.sizes = [s for s in args.sizes if s != "paper"]
     if "tiny" in args.sizes:
         _ensure_tiny_data(REPO / args.data)
     print(f"# training throughput; machine: {_machine(args.threads)}", flush=True)
