@@ -82,10 +82,11 @@ def _data_options(cfg: Config, prefix_keys=("train_dataloader", "val_dataloader"
 
 # ------------------------------------------------------------------------------------------ runs
 class Study:
-    def __init__(self, cfg: Config, dry_run: bool = False):
+    def __init__(self, cfg: Config, dry_run: bool = False, report_only: bool = False):
         self.cfg = cfg
         self.root = Path(cfg.work_dir)
         self.dry_run = dry_run
+        self.report_only = report_only  # tables of the finished runs; trains nothing, writes only the tables
         self.python = sys.executable
 
     def ensure_dataset(self) -> None:
@@ -118,7 +119,7 @@ class Study:
     def run_train(self, name: str, config: str, options: dict, seed: int, load_from: str | None = None) -> dict:
         """One training run in its own work dir; returns its final metrics (done.json), resuming if needed."""
         work = self.root / name
-        if self.dry_run:
+        if self.dry_run or self.report_only:
             return self._run_train_locked(work, name, config, options, seed, load_from)
         work.mkdir(parents=True, exist_ok=True)
         with _RunLock(work, name):
@@ -139,6 +140,8 @@ class Study:
                 raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
                                   f"asked); move {work} away or pass another --work-dir")
             return dict(rec["metrics"], train_loss=_final_train_loss(work))
+        if self.report_only:
+            return {}
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
                 "--allow-new-keys"]
         if (work / "latest.pth").is_file():
@@ -164,6 +167,8 @@ class Study:
         options = dict(_data_options(self.cfg, ("train_dataloader", "val_dataloader")), **self.cfg.pretrain_options)
         metrics = self.run_train(run, config, options, seed)
         emb = self.root / run / "embedding.pth"
+        if self.report_only:
+            return str(emb), metrics
         if not emb.is_file():
             self._call([self.python, str(REPO / "data_tools" / "export_embedding.py"),
                         str(self.root / run / "latest.pth"), str(emb)])
@@ -186,6 +191,8 @@ class Study:
         }, **self.cfg.finetune_options)
         name = f"finetune_{init}{tag}_r{_fmt_ratio(ratio)}_s{seed}"
         metrics = self.run_train(name, self.cfg.finetune_config, options, seed, load_from)
+        if self.report_only:
+            return metrics
         show = self.root / name / "show"
         if self.cfg.get("visualize") and not (show / "done").exists():  # boxes on cameras and BEV, per val sample
             self._call([self.python, str(REPO / "test.py"), self.cfg.finetune_config,
@@ -272,10 +279,12 @@ def _mean_std(values: list[float]) -> dict:
     return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "n": len(v)}
 
 
-def _cell(s: dict, scale: float = 100.0) -> str:
+def _cell(s: dict, scale: float = 100.0, of: int | None = None) -> str:
+    """mean ± std; "(n of N)" where only n of the N seeds have finished (``--report`` on a running study)."""
     if not s["n"]:
         return "-"
-    return f"{s['mean'] * scale:.1f}" + (f" ± {s['std'] * scale:.1f}" if s["n"] > 1 else "")
+    return (f"{s['mean'] * scale:.1f}" + (f" ± {s['std'] * scale:.1f}" if s["n"] > 1 else "")
+            + (f" ({s['n']} of {of})" if of and s["n"] < of else ""))
 
 
 def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
@@ -310,13 +319,13 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
         cells = []
         for m in cfg.metrics:
             a, b = summary[r]["scratch"][m], summary[r]["nsmae"][m]
-            cells += [_cell(a), _cell(b), f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"]
+            cells += [_cell(a, of=len(seeds)), _cell(b, of=len(seeds)), f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"]
         lines.append(f"| {ratio * 100:g} % | " + " | ".join(cells) + " |")
     lines += ["", "Final training loss (summed loss terms, last quarter of each fine-tune: how well it fits its "
               "labelled frames):", "", "| labels | scratch | NS-MAE |", "| --- | --- | --- |"]
     for ratio in ratios:
         a, b = (summary[_fmt_ratio(ratio)][init]["train_loss"] for init in ("scratch", "nsmae"))
-        lines.append(f"| {ratio * 100:g} % | {_cell(a, 1.0)} | {_cell(b, 1.0)} |")
+        lines.append(f"| {ratio * 100:g} % | {_cell(a, 1.0, len(seeds))} | {_cell(b, 1.0, len(seeds))} |")
     if pre:
         lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
                   + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]
@@ -411,8 +420,8 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> Non
     for row in ["baseline"] + [r for r, _ in rows]:
         f = flags[row]
         lines.append(f"| {row} | {tick(f['masking'])} | {tick(f['color'])} | {tick(f['depth_per'])} | "
-                     f"{tick(f['depth_bev'])} | " + " | ".join(_cell(table[row][m]) for m in cfg.metrics)
-                     + f" | {_cell(table[row]['train_loss'], 1.0)} |")
+                     f"{tick(f['depth_bev'])} | " + " | ".join(_cell(table[row][m], of=len(seeds)) for m in cfg.metrics)
+                     + f" | {_cell(table[row]['train_loss'], 1.0, len(seeds))} |")
     atomic_write_text(st.root / "ablation.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"\nstudy: ablation.json and ablation.md written to {st.root}/")
@@ -427,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ratio", type=float, default=0.1, help="label ratio of the ablation")
     p.add_argument("--work-dir", help="override the study's work_dir")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    p.add_argument("--report", action="store_true",
+                   help="write and print the tables of the runs finished so far; train nothing")
     args = p.parse_args(argv)
     try:
         cfg = load_study(args.config)
@@ -437,10 +448,11 @@ def main(argv: list[str] | None = None) -> int:
         if bad:
             raise ConfigError(f"study: label ratios must be in (0, 1], got {bad}")
         seeds = [int(s) for s in (args.seeds or cfg.seeds)]
-        st = Study(cfg, dry_run=args.dry_run)
+        st = Study(cfg, dry_run=args.dry_run, report_only=args.report)
         if not args.dry_run:  # a dry run writes nothing
             Path(cfg.work_dir).mkdir(parents=True, exist_ok=True)
-        st.ensure_dataset()
+        if not args.report:
+            st.ensure_dataset()
         if args.ablation:
             ablation_mode(st, args.ablation, args.ratio, seeds)
         else:

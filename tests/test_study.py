@@ -134,3 +134,28 @@ def test_ablation_default_row_is_the_studys_own_pretraining(tmp_path):
     runs = [line.split("run ")[1] for line in r.stdout.splitlines() if line.startswith("study: run ")]
     assert runs[0] == "finetune_scratch_r0.1_s0" and runs[-2:] == ["pretrain_nsmae_s0", "finetune_nsmae_r0.1_s0"]
     assert len(runs) == 1 + 2 * 7 and not any("default" in r for r in runs)
+
+
+def test_report_tabulates_finished_runs_and_trains_nothing(tmp_path, synthetic_root):
+    cfg = _study_cfg(tmp_path, synthetic_root)
+    r = _run(["--config", str(cfg), "--report"])
+    assert r.returncode == 0, r.stderr
+    assert "study: run" not in r.stdout and not list((tmp_path / "study").glob("*/"))
+    md = (tmp_path / "study" / "study.md").read_text()
+    assert "| 50 % | - | - | - |" in md
+    # one finished run of the two seeds asked: its value, marked "1 of 2"
+    work = tmp_path / "study" / "finetune_scratch_r0.5_s0"
+    work.mkdir()
+    options = {f"{k}.dataset.data_root": str(synthetic_root) for k in ("train_dataloader", "val_dataloader",
+                                                                        "test_dataloader")}
+    options.update({"train_dataloader.dataset.label_ratio": 0.5, "train_dataloader.dataset.label_seed": 0,
+                    "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": 2, "val_interval": 2},
+                    "checkpoint": {"_delete_": True, "interval": 1, "by_epoch": False, "max_keep_ckpts": 1},
+                    "train_dataloader.num_workers": 0, "val_dataloader.num_workers": 0,
+                    "model.heads.object.test_cfg.pre_max_size": 50})
+    (work / "done.json").write_text(json.dumps({
+        "name": work.name, "config": "configs/centerpoint/centerpoint-tiny_synthetic.py", "seed": 0,
+        "load_from": None, "options": options, "metrics": {"mAP": 0.25, "NDS": 0.5}}))
+    r = _run(["--config", str(cfg), "--report", "--seeds", "0", "1"])
+    assert r.returncode == 0, r.stderr
+    assert "| 50 % | 25.0 (1 of 2) | - | - | 50.0 (1 of 2) | - | - |" in (tmp_path / "study" / "study.md").read_text()
