@@ -11,12 +11,12 @@ dataset = dict(scenes=30, frames_per_scene=10, sweeps=0, seed=1, workers=2)
 work_dir = "work_dirs/study/bevfusion-tiny_synthetic"
 ratios = [0.01, 0.05, 0.1, 1.0]
 seeds = [0, 1, 2]
-# 600 fine-tune iterations: at 200 the detector trained from scratch had not started detecting (mAP 0.000 and
-# car AP 0.000-0.001 at 1 % and 10 % labels, seed 0), nor had the one pre-trained on colour alone (A1), so
-# nothing could be compared. The whole default study (3 seeds x 4 ratios x 2 inits of 600 iterations + 3
-# pre-trainings of 8 epochs) is about 5 h on a 2-core CPU; two study processes can share it (OMP_NUM_THREADS=1 each, e.g.
-# `--seeds 0` and `--seeds 1 2`: they share the work dir and never train the same run twice), and `--report`
-# prints the table of the runs finished so far.
+# 600 fine-tune iterations: at 200 the detector trained from scratch had not started detecting (mAP 0.000
+# and car AP 0.000-0.001 at 1 % and 10 % labels, seed 0), nor had the one pre-trained on colour alone (A1),
+# so nothing could be compared. The whole default study (3 seeds x 4 ratios x 2 inits of 600 iterations
+# + 3 pre-trainings of 8 epochs) is about 5 h on a 2-core CPU. Two study processes can share it
+# (OMP_NUM_THREADS=1 each, e.g. `--seeds 0` and `--seeds 1 2`: they share the work dir and never train
+# the same run twice); `--report` prints the table of the runs finished so far.
 pretrain_options = {"train_cfg.max_epochs": 8}
 finetune_iters = 600
 metrics = ["mAP", "NDS", "car_AP", "mIoU"]
