@@ -162,6 +162,12 @@ def build_dataloader(cfg: Mapping, *, train: bool, seed: int, path: str) -> Data
     if train:
         sampler = ResumableDistributedSampler(dataset, shuffle=cfg.get("shuffle", True), seed=seed,
                                               drop_last=cfg.get("drop_last", False))
+        n_batches = math.ceil(len(sampler) / batch_size)
+        if 0 < n_batches <= num_workers and not cfg.get("persistent_workers", False):
+            # Workers start afresh every epoch (that is what seeds them per epoch): an epoch of no more batches
+            # than workers has nothing to prefetch behind, and starting them cost more than the loading itself
+            # (seen: 1 labelled batch per epoch, 2 workers: 3.5 s per iteration against 1.6 s).
+            num_workers = 0
     else:
         sampler = ShardSampler(dataset)
     return DataLoader(
