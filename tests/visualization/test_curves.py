@@ -33,3 +33,24 @@ def test_no_logs_is_a_clear_error(tmp_path):
     (tmp_path / "a.log.json").write_text('{"mode": "train"\n{"mode": "train", "step": 1}\n')
     with pytest.raises(DataError, match=r"a.log.json:1: not a JSON object"):
         read_log_json(tmp_path)
+
+
+def test_curve_hook_replots_at_most_once_per_interval_and_always_at_the_end(tmp_path):
+    from types import SimpleNamespace
+
+    from nsmae.visualization.curves import LearningCurveHook
+
+    _write(tmp_path / "20260101_000000.log.json", [{"mode": "train", "step": 1, "epoch": 1, "loss": 1.0}])
+    runner = SimpleNamespace(work_dir=tmp_path, epoch=0)
+    hook = LearningCurveHook(interval=1, min_interval_s=3600)
+    png = tmp_path / "learning_curves.png"
+    runner.epoch = 1
+    hook.after_train_epoch(runner)  # the first epoch plots
+    assert png.is_file()
+    png.unlink()
+    for e in range(2, 50):  # one-batch epochs: no re-plot within the hour
+        runner.epoch = e
+        hook.after_train_epoch(runner)
+    assert not png.exists()
+    hook.after_run(runner)
+    assert png.is_file()

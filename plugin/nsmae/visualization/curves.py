@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -86,12 +87,19 @@ def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | N
 
 @HOOKS.register_module()
 class LearningCurveHook(Hook):
-    """Writes ``learning_curves.png`` in the work dir after every ``interval`` epochs and at the end."""
+    """Writes ``learning_curves.png`` in the work dir after every ``interval`` epochs, at most once per
+    ``min_interval_s`` seconds, and at the end.
+
+    The time bound matters for short epochs: a fine-tune on 1 % of the labels has one batch per epoch, and
+    re-plotting the whole log after every iteration made an iteration 3.5 s instead of 1.4 s.
+    """
 
     priority = 90
 
-    def __init__(self, interval: int = 1):
+    def __init__(self, interval: int = 1, min_interval_s: float = 60.0):
         self.interval = interval
+        self.min_interval_s = float(min_interval_s)
+        self._last = None
 
     def _plot(self, runner) -> None:
         from nsmae.runner.dist import is_main_process
@@ -103,7 +111,9 @@ class LearningCurveHook(Hook):
                 pass  # nothing logged yet
 
     def after_train_epoch(self, runner) -> None:
-        if runner.epoch % self.interval == 0:
+        now = time.monotonic()
+        if runner.epoch % self.interval == 0 and (self._last is None or now - self._last >= self.min_interval_s):
+            self._last = now
             self._plot(runner)
 
     def after_run(self, runner) -> None:
