@@ -287,15 +287,20 @@ def _cell(s: dict, scale: float = 100.0, of: int | None = None) -> str:
             + (f" ({s['n']} of {of})" if of and s["n"] < of else ""))
 
 
-def study_mode(st: Study, ratios: list[float], seeds: list[int]) -> None:
+def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[str, ...] = ("scratch", "nsmae")) -> None:
     cfg = st.cfg
     runs: dict[str, dict] = {}
     pre_metrics: dict[int, dict] = {}
     for seed in seeds:
-        emb, pre_metrics[seed] = st.pretrain("nsmae", cfg.pretrain_config, seed)
+        pre = st if "nsmae" in inits else Study(cfg, report_only=True)  # scratch-only needs no pre-training
+        emb, pre_metrics[seed] = pre.pretrain("nsmae", cfg.pretrain_config, seed)
         for ratio in ratios:
-            runs[f"scratch_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("scratch", ratio, seed, None)
-            runs[f"nsmae_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune("nsmae", ratio, seed, emb)
+            for init in inits:  # a subset of the inits trains only those; the tables show every finished run
+                runs[f"{init}_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune(init, ratio, seed,
+                                                                           emb if init == "nsmae" else None)
+            for init in {"scratch", "nsmae"} - set(inits):
+                runs[f"{init}_r{_fmt_ratio(ratio)}_s{seed}"] = Study(st.cfg, report_only=True).finetune(
+                    init, ratio, seed, emb if init == "nsmae" else None)
     if st.dry_run:
         return
     summary = {}
@@ -436,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ratio", type=float, default=0.1, help="label ratio of the ablation")
     p.add_argument("--work-dir", help="override the study's work_dir")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    p.add_argument("--inits", nargs="+", choices=["scratch", "nsmae"], default=["scratch", "nsmae"],
+                   help="train only these fine-tunes (to split a study over processes); default both")
     p.add_argument("--report", action="store_true",
                    help="write and print the tables of the runs finished so far; train nothing")
     args = p.parse_args(argv)
@@ -456,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.ablation:
             ablation_mode(st, args.ablation, args.ratio, seeds)
         else:
-            study_mode(st, ratios, seeds)
+            study_mode(st, ratios, seeds, tuple(args.inits))
     except NsmaeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

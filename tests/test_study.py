@@ -159,3 +159,13 @@ def test_report_tabulates_finished_runs_and_trains_nothing(tmp_path, synthetic_r
     r = _run(["--config", str(cfg), "--report", "--seeds", "0", "1"])
     assert r.returncode == 0, r.stderr
     assert "| 50 % | 25.0 (1 of 2) | - | - | 50.0 (1 of 2) | - | - |" in (tmp_path / "study" / "study.md").read_text()
+
+
+def test_inits_split_the_runs(tmp_path, synthetic_root):
+    cfg = str(_study_cfg(tmp_path, synthetic_root))
+    runs = lambda r: [x.split("run ")[1] for x in r.stdout.splitlines() if x.startswith("study: run ")]  # noqa: E731
+    only_scratch = _run(["--config", cfg, "--inits", "scratch", "--dry-run"])
+    assert only_scratch.returncode == 0, only_scratch.stderr
+    assert runs(only_scratch) == ["finetune_scratch_r0.5_s0", "finetune_scratch_r1_s0"]  # no pre-training either
+    only_nsmae = _run(["--config", cfg, "--inits", "nsmae", "--dry-run"])
+    assert runs(only_nsmae) == ["pretrain_nsmae_s0", "finetune_nsmae_r0.5_s0", "finetune_nsmae_r1_s0"]
