@@ -54,3 +54,13 @@ def test_curve_hook_replots_at_most_once_per_interval_and_always_at_the_end(tmp_
     assert not png.exists()
     hook.after_run(runner)
     assert png.is_file()
+
+
+def test_only_headline_val_metrics_get_a_panel():
+    from nsmae.visualization.curves import headline_val_keys
+
+    keys = ["mAP", "NDS", "mATE", "car_AP", "car_AP_0.5", "car_trans_err", "mIoU", "divider/IoU",
+            "divider/IoU@0.5", "drivable_area/best_threshold", "per/AbsRel", "per/RMSE", "bev/delta1"]
+    assert headline_val_keys(keys) == ["NDS", "mAP", "mATE", "mIoU", "bev/delta1", "divider/IoU", "per/AbsRel",
+                                       "per/RMSE"]
+    assert headline_val_keys(keys, limit=3) == ["NDS", "mAP", "mATE"]

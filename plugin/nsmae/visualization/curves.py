@@ -48,8 +48,23 @@ def read_log_json(work_dir: str | os.PathLike) -> dict[str, dict[str, list[tuple
     return {m: {k: sorted(d.items()) for k, d in keys.items()} for m, keys in series.items()}
 
 
+def headline_val_keys(keys: list[str], limit: int = 12) -> list[str]:
+    """The validation metrics worth a panel: summary names first (``mAP``, ``NDS``, ``mIoU``, ``mATE``: no ``_``
+    or ``/``), then view/layer summaries (``per/RMSE``), at most ``limit``; per-class and per-threshold
+    breakdowns (``car_AP_0.5``, ``divider/IoU@0.5``: a hundred of them for nuScenes) stay in the log."""
+    def rank(k: str) -> int:
+        if "_" not in k and "/" not in k:
+            return 0
+        if "/" in k and "_" not in k.split("/", 1)[1] and "@" not in k:
+            return 1
+        return 2
+
+    ranked = sorted((rank(k), k) for k in keys)
+    return [k for r, k in ranked if r < 2][:limit]
+
+
 def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
-    """Plot every training loss term (log scale where positive) and every validation metric to a PNG."""
+    """Plot every training loss term (log scale where positive) and the headline validation metrics to a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -58,7 +73,8 @@ def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | N
     series = read_log_json(work_dir)
     train = {k: v for k, v in series.get("train", {}).items() if k.startswith("loss") or k.endswith("_err")}
     val = series.get("val", {})
-    panels = [("train", k, v) for k, v in sorted(train.items())] + [("val", k, v) for k, v in sorted(val.items())]
+    shown = headline_val_keys(list(val))
+    panels = [("train", k, v) for k, v in sorted(train.items())] + [("val", k, val[k]) for k in shown]
     if not panels:
         raise DataError(f"{work_dir}: the logs hold no loss terms or metrics to plot")
     cols = min(3, len(panels))
@@ -76,8 +92,10 @@ def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | N
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    fig.suptitle(f"learning curves: {Path(work_dir).name}", fontsize=10)
-    fig.tight_layout()
+    more = len(val) - len(shown)
+    fig.suptitle(f"learning curves: {Path(work_dir).name}"
+                 + (f" ({more} more val metrics in the *.log.json)" if more else ""), fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / (3.0 * rows)))  # room for the title above the first row
     out = Path(out) if out else Path(work_dir) / "learning_curves.png"
     with atomic_open(out, "wb") as f:
         fig.savefig(f, format="png", dpi=110)
