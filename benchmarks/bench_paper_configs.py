@@ -24,7 +24,6 @@ import copy
 import json
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -33,15 +32,14 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_camera_encoder import _peak_rss_gb  # noqa: E402
+
 CONFIGS = REPO / "configs"
 DATA = REPO / ".." / "shared" / "data"
 NUSC = DATA / "mmdet3d_demo_nuscenes_sample"
 NUSC_INFO = "n015-2018-07-24-11-22-45+0800.pkl.json"
 KITTI = DATA / "kitti_object_3frames"
-
-
-def _peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9  # KiB on Linux
 
 
 def _plain(x):

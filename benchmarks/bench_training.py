@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_camera_encoder import _peak_rss_gb  # noqa: E402
 
 CASES = {
     "tiny": [
@@ -51,10 +51,6 @@ CASES = {
          "configs/bevfusion/bevfusion-swint_9sweeps-256x704_20e_nuscenes.py"),
     ],
 }
-
-
-def _peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
 def _ensure_tiny_data(root: Path) -> None:

@@ -43,8 +43,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "plugin"))
 
 from nsmae.config import Config  # noqa: E402
-from nsmae.errors import ConfigError, NsmaeError  # noqa: E402
+from nsmae.errors import ConfigError, DataError, NsmaeError  # noqa: E402
 from nsmae.fileio import atomic_write_json, atomic_write_text  # noqa: E402
+from nsmae.visualization import read_log_json  # noqa: E402
 
 _REQUIRED = ("pretrain_config", "finetune_config", "data_root", "work_dir")
 
@@ -130,13 +131,14 @@ class Study:
         done = work / "done.json"
         if done.is_file():
             rec = json.loads(done.read_text())
-            want = {"config": config, "seed": seed, "load_from": load_from, "options": options}
+            # as JSON holds it (tuples as lists), to compare with what done.json recorded
+            want = json.loads(json.dumps({"config": config, "seed": seed, "load_from": load_from, "options": options}))
             got = {k: rec.get(k) for k in want}
             if got["load_from"] and load_from:  # a study dir may be moved: the run it starts from is what counts
                 got["load_from"], want["load_from"] = (str(Path(*Path(x).parts[-2:])) for x in (got["load_from"],
                                                                                                load_from))
-            if json.loads(json.dumps(want)) != got:  # a finished run of other settings is not this run's result
-                diff = {k: (got[k], want[k]) for k in want if json.loads(json.dumps(want[k])) != got[k]}
+            if want != got:  # a finished run of other settings is not this run's result
+                diff = {k: (got[k], want[k]) for k in want if want[k] != got[k]}
                 raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
                                   f"asked); move {work} away or pass another --work-dir")
             return dict(rec["metrics"], train_loss=_final_train_loss(work))
@@ -259,16 +261,15 @@ def _last_val_metrics(work: Path) -> dict:
 
 def _final_train_loss(work: Path) -> float | None:
     """Mean summed training loss over the last quarter of the run's logged iterations: how well the run fits its
-    labelled frames, beside the val metrics (how well it generalises)."""
-    rows = []
-    for f in sorted(work.glob("*.log.json")):
-        rows += [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
-    train = [r for r in rows if r.get("mode") == "train" and isinstance(r.get("loss"), (int, float))]
-    if not train:
+    labelled frames, beside the val metrics (how well it generalises). Resumed runs count each step once."""
+    try:
+        loss = read_log_json(work).get("train", {}).get("loss", [])
+    except DataError:
         return None
-    last = max(r.get("step", 0) for r in train)
-    tail = [r["loss"] for r in train if r.get("step", 0) >= 0.75 * last]
-    return float(np.mean(tail))
+    if not loss:
+        return None
+    last = loss[-1][0]
+    return float(np.mean([v for step, v in loss if step >= 0.75 * last]))
 
 
 # ------------------------------------------------------------------------------------------ tables
@@ -291,15 +292,14 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
     cfg = st.cfg
     runs: dict[str, dict] = {}
     pre_metrics: dict[int, dict] = {}
+    report = st if st.report_only else Study(cfg, report_only=True)  # reads finished runs only, trains nothing
     for seed in seeds:
-        pre = st if "nsmae" in inits else Study(cfg, report_only=True)  # scratch-only needs no pre-training
-        emb, pre_metrics[seed] = pre.pretrain("nsmae", cfg.pretrain_config, seed)
+        # only the inits asked for train (a scratch-only process needs no pre-training); the tables show every
+        # finished run
+        emb, pre_metrics[seed] = (st if "nsmae" in inits else report).pretrain("nsmae", cfg.pretrain_config, seed)
         for ratio in ratios:
-            for init in inits:  # a subset of the inits trains only those; the tables show every finished run
-                runs[f"{init}_r{_fmt_ratio(ratio)}_s{seed}"] = st.finetune(init, ratio, seed,
-                                                                           emb if init == "nsmae" else None)
-            for init in {"scratch", "nsmae"} - set(inits):
-                runs[f"{init}_r{_fmt_ratio(ratio)}_s{seed}"] = Study(st.cfg, report_only=True).finetune(
+            for init in ("scratch", "nsmae"):
+                runs[f"{init}_r{_fmt_ratio(ratio)}_s{seed}"] = (st if init in inits else report).finetune(
                     init, ratio, seed, emb if init == "nsmae" else None)
     if st.dry_run:
         return
