@@ -14,7 +14,8 @@ schedules and the metrics to report:
   twice with the SAME iterations, labelled subset (``label_ratio``, ``label_seed`` = seed: nested subsets) and
   seed: from scratch and from the exported NS-MAE embedding (``load_from``).
 - ablation mode: every pre-training config in the folder (A1 ... default of Table 6) is pre-trained and
-  fine-tuned at one ratio, next to the baseline (no pre-training).
+  fine-tuned at one ratio, next to the baseline (no pre-training). ``--rows A1 A2`` trains only those rows
+  (to split the ablation over processes, like ``--inits`` splits the study); the table shows every finished row.
 
 Every run is its own work dir under the study's ``work_dir`` (``pretrain_<name>_s<seed>``,
 ``finetune_<init>_r<ratio>_s<seed>``) and is a ``train.py`` subprocess. A finished run leaves
@@ -389,7 +390,8 @@ def _same_config(a: str, b: str) -> bool:
     return da == db
 
 
-def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> None:
+def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int], only: list[str] | None = None) -> None:
+    """``only``: train just these rows (to split the ablation over processes); the table shows every finished row."""
     cfg = st.cfg
     files = sorted(Path(folder).glob("*.py"))
     rows = []
@@ -399,16 +401,24 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int]) -> Non
             rows.append((row, str(match[0])))
     if not rows:
         raise ConfigError(f"study --ablation: no pre-train configs named a1_*, a2_*, b1_* ... default* in {folder}")
+    known = ["baseline"] + [r for r, _ in rows]
+    only = None if only is None else {o.lower() for o in only}  # "a1" or "A1"
+    unknown = sorted(only - {k.lower() for k in known}) if only else []
+    if unknown:
+        raise ConfigError(f"study --rows: {unknown} are not rows of the ablation in {folder}; expected some of {known}")
+    report = st if st.report_only else Study(cfg, report_only=True)  # reads finished runs only, trains nothing
+    runner = lambda row: st if only is None or row.lower() in only else report  # noqa: E731
     results: dict[str, dict] = {"baseline": {}}
     for seed in seeds:
-        results["baseline"][seed] = st.finetune("scratch", ratio, seed, None)
+        results["baseline"][seed] = runner("baseline").finetune("scratch", ratio, seed, None)
         for row, path in rows:
+            r = runner(row)
             if row == "default" and _same_config(path, cfg.pretrain_config):  # the study's own runs
-                emb, _ = st.pretrain("nsmae", cfg.pretrain_config, seed)
-                results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb)
+                emb, _ = r.pretrain("nsmae", cfg.pretrain_config, seed)
+                results.setdefault(row, {})[seed] = r.finetune("nsmae", ratio, seed, emb)
                 continue
-            emb, _ = st.pretrain(row, path, seed)
-            results.setdefault(row, {})[seed] = st.finetune("nsmae", ratio, seed, emb, tag=f"-{row}")
+            emb, _ = r.pretrain(row, path, seed)
+            results.setdefault(row, {})[seed] = r.finetune("nsmae", ratio, seed, emb, tag=f"-{row}")
     if st.dry_run:
         return
     table = {row: {m: _mean_std([results[row][s].get(m) for s in seeds]) for m in [*cfg.metrics, "train_loss"]}
@@ -443,6 +453,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     p.add_argument("--inits", nargs="+", choices=["scratch", "nsmae"], default=["scratch", "nsmae"],
                    help="train only these fine-tunes (to split a study over processes); default both")
+    p.add_argument("--rows", nargs="+", metavar="ROW",
+                   help="ablation: train only these rows (baseline a1 a2 b1 b2 b3 b4 default), to split it over "
+                        "processes; default all")
     p.add_argument("--report", action="store_true",
                    help="write and print the tables of the runs finished so far; train nothing")
     args = p.parse_args(argv)
@@ -461,7 +474,9 @@ def main(argv: list[str] | None = None) -> int:
         if not args.report:
             st.ensure_dataset()
         if args.ablation:
-            ablation_mode(st, args.ablation, args.ratio, seeds)
+            ablation_mode(st, args.ablation, args.ratio, seeds, args.rows)
+        elif args.rows:
+            raise ConfigError("study: --rows selects rows of the ablation; it needs --ablation DIR")
         else:
             study_mode(st, ratios, seeds, tuple(args.inits))
     except NsmaeError as e:

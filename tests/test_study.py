@@ -169,3 +169,18 @@ def test_inits_split_the_runs(tmp_path, synthetic_root):
     assert runs(only_scratch) == ["finetune_scratch_r0.5_s0", "finetune_scratch_r1_s0"]  # no pre-training either
     only_nsmae = _run(["--config", cfg, "--inits", "nsmae", "--dry-run"])
     assert runs(only_nsmae) == ["pretrain_nsmae_s0", "finetune_nsmae_r0.5_s0", "finetune_nsmae_r1_s0"]
+
+
+def test_ablation_rows_split_the_runs(tmp_path):
+    base = ["--config", "configs/study/bevfusion-tiny_synthetic.py", "--ablation", "configs/nsmae/ablation/",
+            "--seeds", "0", "--work-dir", str(tmp_path / "never-written"), "--dry-run"]
+    runs = lambda r: [x.split("run ")[1] for x in r.stdout.splitlines() if x.startswith("study: run ")]  # noqa: E731
+    r = _run([*base, "--rows", "a1", "B2"])  # either case
+    assert r.returncode == 0, r.stderr
+    assert runs(r) == ["pretrain_A1_s0", "finetune_nsmae-A1_r0.1_s0", "pretrain_B2_s0", "finetune_nsmae-B2_r0.1_s0"]
+    r = _run([*base, "--rows", "baseline"])
+    assert runs(r) == ["finetune_scratch_r0.1_s0"]
+    bad = _run([*base, "--rows", "A1", "C7"])
+    assert bad.returncode == 2 and "['c7']" in bad.stderr and "B4" in bad.stderr and "study: run" not in bad.stdout
+    no_ablation = _run(["--config", "configs/study/bevfusion-tiny_synthetic.py", "--rows", "A1", "--dry-run"])
+    assert no_ablation.returncode == 2 and "--ablation" in no_ablation.stderr
