@@ -354,3 +354,32 @@ def test_console_scripts_are_installed():
     bindir = Path(sys.executable).parent
     assert (bindir / "nsmae-train").exists() and (bindir / "nsmae-test").exists()
     assert os.access(bindir / "nsmae-train", os.X_OK)
+
+
+def test_parameters_no_loss_reaches_are_named_once(tmp_path, write_toy_config):
+    @MODELS.register_module(force=True)
+    class HalfUsedMLP(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.used = torch.nn.Linear(8, 1)
+            self.unused = torch.nn.Sequential(torch.nn.Linear(1, 4), torch.nn.Linear(4, 1))
+
+        def loss(self, batch):
+            return {"loss_main": (self.used(batch["x"]) - batch["y"]).pow(2).mean()}
+
+        def predict(self, batch):
+            return [{}] * len(batch["x"])
+
+    path = write_toy_config(model=dict(type="HalfUsedMLP"), val_evaluator=None,
+                            train_cfg=dict(by_epoch=True, max_epochs=2))
+    runner = Runner(_cfg(path, tmp_path / "w"))
+    runner.train()
+    log = runner.logger.log_file.read_text()
+    assert log.count("got no gradient in the first step") == 1  # once per run, not per step
+    assert "4 of 6 trainable parameter tensors got no gradient in the first step: unused.0 (2), unused.1 (2)" in log
+    assert "used.weight" not in log.split("got no gradient")[1].split("\n")[0]
+    # a model whose every parameter trains says nothing
+    toy = Runner(_cfg(write_toy_config("all_used.py", val_evaluator=None, train_cfg=dict(by_epoch=True, max_epochs=1)),
+                      tmp_path / "w2"))
+    toy.train()
+    assert "got no gradient" not in toy.logger.log_file.read_text()

@@ -214,6 +214,7 @@ class Runner:
         if not ow:
             raise ConfigError("the config has no optim_wrapper = dict(optimizer=dict(type='AdamW', lr=...))")
         self.accum = int(ow.get("accumulative_counts", 1))
+        self._grads_checked = False  # the first optimiser step names the parameters no loss reached
         if self.accum < 1:
             raise ConfigError(f"optim_wrapper.accumulative_counts must be >= 1, got {self.accum}")
         clip = ow.get("clip_grad")
@@ -449,6 +450,9 @@ class Runner:
             total, log_vars = self._parse_losses(losses, batch)
             self.scaler.scale(total / window_len).backward()
         if step_now:
+            if not self._grads_checked:
+                self._grads_checked = True
+                self._warn_untrained(self.model)
             if self.clip_grad:
                 self.scaler.unscale_(self.optimizer)
                 norm = nn.utils.clip_grad_norm_(self.model.parameters(), **self.clip_grad)
@@ -459,6 +463,27 @@ class Runner:
             if self.scheduler is not None:
                 self.scheduler.step()
         return log_vars
+
+    def _warn_untrained(self, model: nn.Module) -> list[str]:
+        """Once per run, after the first backward: name the trainable parameters no loss reached.
+
+        They keep their initial weights for the whole run (e.g. colour-only NS-MAE pre-training renders from the
+        camera frustum, so the lidar branch and the fuser of a fused embedding never move). Returns the module
+        prefixes (two levels) that got no gradient."""
+        none = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+        if not none:
+            return []
+        groups: dict[str, int] = {}
+        for n in none:
+            key = ".".join(n.split(".")[:2])
+            groups[key] = groups.get(key, 0) + 1
+        total = sum(1 for p in model.parameters() if p.requires_grad)
+        self.logger.warning(
+            f"{len(none)} of {total} trainable parameter tensors got no gradient in the first step: "
+            + ", ".join(f"{k} ({v})" for k, v in groups.items())
+            + ". No configured loss reaches them, so they keep their initial weights; freeze them, or add a loss "
+              "that reads them, if that is not intended.")
+        return list(groups)
 
     def _parse_losses(self, losses: Mapping, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
         if not isinstance(losses, Mapping):

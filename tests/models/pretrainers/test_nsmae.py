@@ -165,3 +165,33 @@ def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cf
     r = subprocess.run([sys.executable, str(repo / "data_tools" / "export_embedding.py"), str(tmp_path / "bad.pth"),
                         str(out)], capture_output=True, text=True)
     assert r.returncode == 2 and "no 'embedding.*' weights" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("loss, reaches, misses", [
+    # colour and D^PER render from the camera frustum e_per: they train the camera branch only
+    ("color", ("img_backbone", "img_neck", "view_transform"), ("pts_middle_encoder", "fuser")),
+    ("depth_per", ("img_backbone", "img_neck", "view_transform"), ("pts_middle_encoder", "fuser")),
+    # D^BEV renders from the fused BEV: it trains the lidar branch, the fuser and the camera lift's BEV path
+    ("depth_bev", ("pts_middle_encoder", "fuser", "img_backbone"), ()),
+])
+def test_each_loss_reaches_the_branches_it_renders_from(tiny_pretrain_cfg, loss, reaches, misses):
+    """Which embedding parts each reconstruction loss trains (the ablation's rows differ by exactly this)."""
+    cfg = copy.deepcopy(tiny_pretrain_cfg.model)
+    cfg["losses"] = {k: (v if k == loss else None) for k, v in cfg["losses"].items()}
+    if loss != "depth_bev":
+        cfg["render_heads"]["bev"] = None
+    torch.manual_seed(0)
+    model = MODELS.build(cfg).train()
+    out = model.loss(_batch(tiny_pretrain_cfg))
+    assert sorted(k for k in out if k.startswith("loss")) == [f"loss_{loss}"]
+    out[f"loss_{loss}"].backward()
+
+    def has_grad(module):
+        grads = [p.grad for n, p in model.named_parameters() if n.startswith(f"embedding.{module}.")]
+        assert grads, module
+        return any(g is not None and g.abs().sum() > 0 for g in grads)
+
+    for m in reaches:
+        assert has_grad(m), f"{loss} does not reach {m}"
+    for m in misses:
+        assert not has_grad(m), f"{loss} reaches {m}"
