@@ -91,6 +91,11 @@ class Study:
         self.report_only = report_only  # tables of the finished runs; trains nothing, writes only the tables
         self.python = sys.executable
 
+    def reader(self) -> Study:
+        """A Study that only reads finished runs and trains nothing: this one if report-only, else a twin (for the
+        runs another process trains: ``--inits``, ``--rows``)."""
+        return self if self.report_only else Study(self.cfg, report_only=True)
+
     def ensure_dataset(self) -> None:
         root = Path(self.cfg.data_root)
         if (root / "infos_train.json").is_file() and (root / "infos_val.json").is_file():
@@ -293,7 +298,7 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
     cfg = st.cfg
     runs: dict[str, dict] = {}
     pre_metrics: dict[int, dict] = {}
-    report = st if st.report_only else Study(cfg, report_only=True)  # reads finished runs only, trains nothing
+    report = st.reader()
     for seed in seeds:
         # only the inits asked for train (a scratch-only process needs no pre-training); the tables show every
         # finished run
@@ -406,13 +411,13 @@ def ablation_mode(st: Study, folder: str, ratio: float, seeds: list[int], only: 
     unknown = sorted(only - {k.lower() for k in known}) if only else []
     if unknown:
         raise ConfigError(f"study --rows: {unknown} are not rows of the ablation in {folder}; expected some of {known}")
-    report = st if st.report_only else Study(cfg, report_only=True)  # reads finished runs only, trains nothing
-    runner = lambda row: st if only is None or row.lower() in only else report  # noqa: E731
+    report = st.reader()
+    trainer = lambda row: st if only is None or row.lower() in only else report  # noqa: E731
     results: dict[str, dict] = {"baseline": {}}
     for seed in seeds:
-        results["baseline"][seed] = runner("baseline").finetune("scratch", ratio, seed, None)
+        results["baseline"][seed] = trainer("baseline").finetune("scratch", ratio, seed, None)
         for row, path in rows:
-            r = runner(row)
+            r = trainer(row)
             if row == "default" and _same_config(path, cfg.pretrain_config):  # the study's own runs
                 emb, _ = r.pretrain("nsmae", cfg.pretrain_config, seed)
                 results.setdefault(row, {})[seed] = r.finetune("nsmae", ratio, seed, emb)

@@ -6,6 +6,7 @@ config keys it reads.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import os
@@ -214,9 +215,9 @@ class Runner:
         if not ow:
             raise ConfigError("the config has no optim_wrapper = dict(optimizer=dict(type='AdamW', lr=...))")
         self.accum = int(ow.get("accumulative_counts", 1))
-        self._grads_checked = False  # the first optimiser step names the parameters no loss reached
         if self.accum < 1:
             raise ConfigError(f"optim_wrapper.accumulative_counts must be >= 1, got {self.accum}")
+        self._grads_checked = False  # the first optimiser step names the parameters no loss reached
         clip = ow.get("clip_grad")
         self.clip_grad = dict(clip) if clip else None
         self._setup_amp()
@@ -464,26 +465,22 @@ class Runner:
                 self.scheduler.step()
         return log_vars
 
-    def _warn_untrained(self, model: nn.Module) -> list[str]:
+    def _warn_untrained(self, model: nn.Module) -> None:
         """Once per run, after the first backward: name the trainable parameters no loss reached.
 
         They keep their initial weights for the whole run (e.g. colour-only NS-MAE pre-training renders from the
-        camera frustum, so the lidar branch and the fuser of a fused embedding never move). Returns the module
-        prefixes (two levels) that got no gradient."""
+        camera frustum, so the lidar branch and the fuser of a fused embedding never move); grouped by module
+        (two name levels)."""
         none = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
         if not none:
-            return []
-        groups: dict[str, int] = {}
-        for n in none:
-            key = ".".join(n.split(".")[:2])
-            groups[key] = groups.get(key, 0) + 1
+            return
+        groups = collections.Counter(".".join(n.split(".")[:2]) for n in none)  # insertion (module) order
         total = sum(1 for p in model.parameters() if p.requires_grad)
         self.logger.warning(
             f"{len(none)} of {total} trainable parameter tensors got no gradient in the first step: "
             + ", ".join(f"{k} ({v})" for k, v in groups.items())
             + ". No configured loss reaches them, so they keep their initial weights; freeze them, or add a loss "
               "that reads them, if that is not intended.")
-        return list(groups)
 
     def _parse_losses(self, losses: Mapping, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
         if not isinstance(losses, Mapping):
