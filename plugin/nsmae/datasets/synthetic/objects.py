@@ -19,7 +19,8 @@ make traffic plausible and collision-free:
 Every candidate's footprint swept over the scene's time span is tested against
 every other track's (separating-axis test with a clearance); an object that
 conflicts with an object of higher priority is dropped. No two boxes overlap in
-any frame.
+any frame. The speeds, spacings, clearances and probabilities of these rules are
+the fields of :class:`ActorTuning`; the densities are :class:`ActorConfig`'s.
 """
 
 from __future__ import annotations
@@ -31,10 +32,10 @@ import numpy as np
 
 from nsmae.datasets.synthetic.geometry import Solids, rects_overlap
 from nsmae.datasets.synthetic.textures import KIND_INDEX
-from nsmae.datasets.synthetic.world import _ZONE_MARGIN, EgoRoute, World, _road_sides
+from nsmae.datasets.synthetic.world import _AISLE, _BAY_DEPTH, _ZONE_MARGIN, CarPark, EgoRoute, Road, World, _road_sides
 from nsmae.structures import ATTRIBUTES, CLASSES, wrap_angle
 
-__all__ = ["Actors", "ActorConfig", "MEAN_SIZES", "EGO_SIZE", "ATTRIBUTE_NAMES", "generate_actors"]
+__all__ = ["Actors", "ActorConfig", "ActorTuning", "MEAN_SIZES", "EGO_SIZE", "ATTRIBUTE_NAMES", "generate_actors"]
 
 #: nuScenes mean box sizes ``(dx, dy, dz)`` (length along the heading, width, height) and the spread
 #: (log-normal sigma) of the per-instance variation.
@@ -65,12 +66,14 @@ PARTS = {
     "car/1": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.55), ("car_cabin", -0.47, 0.16, -0.45, 0.45, 0.55, 1.0)),
     "car/2": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.52), ("car_cabin", -0.48, 0.3, -0.47, 0.47, 0.52, 1.0)),
     "truck": (("truck_cab", 0.25, 0.5, -0.49, 0.49, 0.0, 0.8), ("truck_cargo", -0.5, 0.23, -0.5, 0.5, 0.0, 1.0)),
-    "construction_vehicle": (("cv_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.45), ("cv_cab", -0.35, 0.1, -0.5, 0.05, 0.45, 1.0),
+    "construction_vehicle": (("cv_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.45),
+                             ("cv_cab", -0.35, 0.1, -0.5, 0.05, 0.45, 1.0),
                              ("cv_boom", 0.1, 0.5, -0.08, 0.08, 0.45, 0.85)),
     "bus": (("bus", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
     "trailer": (("trailer", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
     "barrier": (("barrier", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
-    "motorcycle/0": (("cycle_frame", -0.5, 0.5, -0.22, 0.22, 0.0, 0.75), ("handlebar", 0.2, 0.35, -0.5, 0.5, 0.75, 1.0)),
+    "motorcycle/0": (("cycle_frame", -0.5, 0.5, -0.22, 0.22, 0.0, 0.75),
+                     ("handlebar", 0.2, 0.35, -0.5, 0.5, 0.75, 1.0)),
     "motorcycle/1": (("cycle_frame", -0.5, 0.5, -0.22, 0.22, 0.0, 0.5), ("rider", -0.3, 0.12, -0.4, 0.4, 0.5, 0.86),
                      ("head", -0.2, 0.02, -0.15, 0.15, 0.86, 1.0)),
     "bicycle/0": (("cycle_frame", -0.5, 0.5, -0.1, 0.1, 0.0, 0.82), ("handlebar", 0.22, 0.36, -0.5, 0.5, 0.82, 1.0)),
@@ -193,6 +196,127 @@ class ActorConfig:
     clearance: float = 0.15  # minimum gap between any two objects' footprints, metres
 
 
+@dataclass(frozen=True)
+class ActorTuning:
+    """The tuning constants of :func:`generate_actors`: what traffic looks like, as opposed to how much of it.
+
+    :class:`ActorConfig` holds the densities a user changes; these fix speeds, spacings, clearances and
+    probabilities. Lengths are metres, along a road (``s``) or across it (``u``) unless noted; speeds are m/s;
+    ``(lo, hi)`` pairs are the bounds of a uniform draw. The generated dataset is a function of every value
+    here: changing one changes every scene.
+    """
+
+    # ------------------------------------------------ unit mixes: (kind, relative frequency)
+    # moving platoons; "tow" is a truck towing a trailer
+    lane_mix: tuple = (("car", 0.78), ("truck", 0.07), ("bus", 0.04), ("tow", 0.03), ("motorcycle", 0.045),
+                       ("construction_vehicle", 0.01), ("bicycle", 0.015))
+    # queues at a red stop line (the lane mix without tows, construction vehicles and bicycles)
+    queue_mix: tuple = (("car", 0.78), ("truck", 0.07), ("bus", 0.04), ("motorcycle", 0.045))
+    # parking lanes
+    park_mix: tuple = (("car", 0.8), ("truck", 0.07), ("trailer", 0.015), ("construction_vehicle", 0.015),
+                       ("bus", 0.02), ("motorcycle", 0.04), ("bicycle", 0.04))
+    # car-park bays
+    carpark_mix: tuple = (("car", 0.9), ("truck", 0.06), ("motorcycle", 0.04))
+    # ------------------------------------------------ platoons (both road families)
+    density_floor: float = 1e-3  # a density of ActorConfig is floored at this before a gap is divided by it
+    gap_per_speed: float = 1.5  # mean platoon gap grows by this many metres per m/s of speed (s)
+    platoon_gap_min: float = 2.0  # least bumper-to-bumper gap in a moving platoon, m
+    moving_speed: float = 0.1  # a platoon slower than this (the ego's at rest) is labelled stopped, m/s
+    # ------------------------------------------------ family-0 (green) lanes
+    green_speed: tuple[float, float] = (3.0, 13.0)  # platoon speed of a lane other than the ego's, m/s
+    green_draw_spacing: float = 6.0  # one candidate unit is drawn per this many lane metres (+ 2), m
+    green_gap: float = 10.0  # mean platoon gap at standstill, at traffic density 1, m
+    ego_gap: float = 1.5  # least gap in front of and behind the ego in its lane's platoon, m
+    # ------------------------------------------------ family-1 (red) lanes
+    queue_zone_pad: float = 1.5  # crossing zones of a red lane: the stop-line margin plus this, m
+    queue_rate: float = 1.6  # mean vehicles queued at a stop line (Poisson), at traffic density 1
+    queue_max: int = 6  # most vehicles in one queue
+    queue_reach: float = 30.0  # stop lines up to this far outside the sampled stretch get a queue, m
+    queue_stop_gap: float = 0.3  # the first queued vehicle stops this far behind the stop line, m
+    queue_length: float = 80.0  # a queue reaches at most this far back from the stop line, m
+    queue_gap_min: float = 1.0  # least gap between queued vehicles, m
+    queue_gap_mean: float = 1.2  # mean extra gap between queued vehicles (exponential), m
+    queue_clear: float = 8.0  # a queued box this close (centre) to another crossing zone is dropped, m
+    red_speed: tuple[float, float] = (3.0, 11.0)  # platoon speed of a red lane (clear of crossings), m/s
+    red_draw_spacing: float = 8.0  # one candidate unit per this many lane metres (+ 2), m
+    red_gap: float = 14.0  # mean platoon gap at standstill, at traffic density 1, m
+    # ------------------------------------------------ shoulders: parking lanes
+    shoulder_zone_pad: float = 3.0  # crossing zones of a shoulder: the stop-line margin plus this, m
+    park_draw_spacing: float = 5.0  # one candidate per this many shoulder metres (+ 2), m
+    park_width_slack: float = 0.1  # a parked vehicle may be this much wider than the shoulder, m
+    park_gap_min: float = 0.8  # least gap between parked vehicles, m
+    park_gap_mean: float = 2.5  # mean extra gap between parked vehicles (exponential), m
+    park_yaw_noise: float = 0.02  # sigma of a parked vehicle's heading noise, rad
+    park_u_jitter: float = 0.15  # lateral offset, uniform in +-this fraction of the shoulder's free width
+    # ------------------------------------------------ shoulders: work zones
+    work_zone_length: tuple[float, float] = (14.0, 32.0)  # length of a work zone, m
+    work_zone_clear: float = 20.0  # a work zone starts and ends at least this far inside the stretch, m
+    work_zone_buffer: float = 3.0  # no crossing zone may come this close to a work zone, m
+    work_zone_park_gap: float = 1.5  # parked vehicles keep this far from a work zone, m
+    cone_start: float = 1.0  # first cone this far into the work zone, m
+    cone_end: float = 0.5  # no cone within this of the work zone's end, m
+    cone_spacing: tuple[float, float] = (2.0, 3.5)  # distance between cones (one draw per zone), m
+    cone_u: float = 0.35  # cones stand this far outside the lane edge, m
+    cone_yaw: float = 3.0  # a cone's heading is uniform in +-this (its shape is symmetric), rad
+    barrier_width_margin: float = 0.3  # an end barrier is at most the shoulder width minus this, m
+    barrier_u: float = 0.1  # end barriers sit this far outwards of the shoulder's centre line, m
+    machine_cv_p: float = 0.7  # probability that a work zone's machine is a construction vehicle (else a truck)
+    machine_length_margin: float = 4.0  # the machine is at most the zone length minus this, m
+    machine_width_slack: float = 0.2  # the machine may be this much wider than the shoulder, m
+    machine_u: float = 0.15  # the machine sits this far outwards of the shoulder's centre line, m
+    # ------------------------------------------------ shoulders: bike lanes
+    bike_speed: tuple[float, float] = (2.5, 6.0)  # cyclists' speed (one per lane), m/s
+    bike_draw_spacing: float = 20.0  # one candidate per this many lane metres (+ 2), m
+    rider_height: float = 1.6  # least box height of a bicycle with its rider, m
+    bike_gap_min: float = 3.0  # least gap between cyclists, m
+    bike_gap_mean: float = 45.0  # mean extra gap between cyclists at pedestrian density 1, m
+    # ------------------------------------------------ sidewalks
+    sidewalk_min_width: float = 2.0  # narrower sidewalks get no pedestrians, m
+    kerb_inset: float = 0.4  # a green road's carriageway, shrunk by this, is where red walkers stop, m
+    walk_lane_first: float = 1.0  # first walking lane this far from the kerb, m
+    walk_lane_margin: float = 0.45  # no walking lane within this of the sidewalk's outer edge, m
+    walk_lane_step: float = 0.95  # distance between walking lanes, m
+    walk_speed: tuple[float, float] = (0.9, 1.6)  # walking speed (one per walking lane), m/s
+    walk_draw_spacing: float = 5.0  # one candidate walker per this many metres (+ 2), m
+    child_p: float = 0.08  # probability that a walker is a child
+    child_scale: tuple[float, float, float] = (0.8, 0.8, 0.68)  # a child's box relative to an adult's (dx, dy, dz)
+    walk_gap_min: float = 0.8  # least gap between walkers in a lane, m
+    walk_gap_mean: float = 40.0  # mean extra gap between walkers at pedestrian density 1, m
+    kerb_wait: float = 0.5  # a walker whose walk comes this close to a green carriageway waits instead, m
+    stand_spacing: float = 90.0  # one standing pedestrian per this many sidewalk metres (Poisson mean), m
+    sitting_p: float = 0.04  # probability that a standing pedestrian sits or lies instead
+    sitting_height: float = 0.7  # a sitting pedestrian's height relative to a standing one
+    stand_u_inner: float = 0.6  # standing pedestrians keep this far from the kerb, m
+    stand_u_outer: float = 0.4  # and this far from the sidewalk's outer edge, m
+    kerb_object_spacing: float = 120.0  # one cone or barrier at the kerb per this many metres (Poisson), m
+    kerb_cone_p: float = 0.6  # probability that a kerb object is a cone (else a barrier)
+    kerb_object_u: float = 0.45  # kerb objects stand this far from the kerb, m
+    parked_cycle_spacing: float = 150.0  # one parked bicycle per this many sidewalk metres (Poisson), m
+    parked_cycle_height: float = 1.15  # most box height of a parked bicycle (no rider), m
+    parked_cycle_u: float = 0.4  # parked bicycles stand this far inside the sidewalk's outer edge, m
+    parked_cycle_yaw_noise: float = 0.1  # sigma of their heading noise about square to the road, rad
+    # ------------------------------------------------ car parks
+    carpark_reach: float = 30.0  # lots up to this much farther than the sampling radius are filled, m
+    bay_max_length: float = 4.95  # most length of a vehicle in a bay, m
+    bay_max_width: float = 2.3  # most width of a vehicle in a bay, m
+    bay_flip_p: float = 0.3  # probability that a vehicle is parked tail-in
+    bay_yaw_noise: float = 0.03  # sigma of a parked vehicle's heading noise, rad
+    bay_pos_noise: float = 0.1  # sigma of a parked vehicle's position noise (each axis), m
+    lot_peds: float = 2.0  # mean pedestrians per lot (Poisson), at pedestrian density 1
+    aisle_end_margin: float = 1.0  # lot pedestrians keep this far from the lot's short sides, m
+    aisle_spread: float = 1.5  # lateral spread about the aisle's centre line, uniform in +-this, m
+    aisle_speed: tuple[float, float] = (0.6, 1.2)  # lot pedestrians' walking speed, m/s
+    aisle_walk_p: float = 0.6  # probability that a lot pedestrian walks (if the walk stays in the lot)
+    aisle_walk_margin: float = 0.5  # a walk must stay this far inside the lot's short sides, m
+    # ------------------------------------------------ appearance variants (see .textures)
+    ped_styles: int = 9  # pedestrian variants drawn uniformly from 0 .. ped_styles - 1
+    barrier_styles: int = 3  # barrier colour variants (``_appearance`` knows 3)
+
+
+#: Conflict priorities of the track types (lower wins when two swept footprints overlap).
+_P_EGO, _P_GREEN, _P_QUEUE, _P_RED, _P_PARKED, _P_WORK, _P_BIKE, _P_WALK, _P_STAND, _P_KERB = range(10)
+
+
 class _Pool:
     """Candidate objects accumulated as arrays (one append per group, no per-object loop)."""
 
@@ -245,12 +369,6 @@ def _chain(rng, start: float, end: float, direction: int, lengths: np.ndarray, g
     centre = start + direction * (far - lengths / 2)
     keep = np.nonzero(far <= abs(end - start))[0]
     return centre[keep], keep
-
-
-_LANE_MIX = (("car", 0.78), ("truck", 0.07), ("bus", 0.04), ("tow", 0.03), ("motorcycle", 0.045),
-             ("construction_vehicle", 0.01), ("bicycle", 0.015))
-_PARK_MIX = (("car", 0.8), ("truck", 0.07), ("trailer", 0.015), ("construction_vehicle", 0.015), ("bus", 0.02),
-             ("motorcycle", 0.04), ("bicycle", 0.04))
 
 
 def _draw_mix(rng, mix, n):
@@ -323,7 +441,53 @@ def _in_zones(s_lo, s_hi, zones) -> np.ndarray:
     return ((np.asarray(s_lo)[:, None] <= zones[None, :, 1]) & (np.asarray(s_hi)[:, None] >= zones[None, :, 0])).any(1)
 
 
-def generate_actors(rng, world: World, route: EgoRoute, t_range, centre, config: ActorConfig = ActorConfig()):
+@dataclass
+class _Scene:
+    """What every placement step of :func:`generate_actors` shares."""
+
+    rng: np.random.Generator
+    world: World
+    route: EgoRoute
+    config: ActorConfig
+    tuning: ActorTuning
+    pool: _Pool
+    t0: float
+    t1: float
+    ego_track: int
+
+    @property
+    def span(self) -> float:
+        return self.t1 - self.t0
+
+
+@dataclass
+class _Side:
+    """One side of one road, sampled over ``[s_lo, s_hi]``; its lanes travel along ``tau`` (+1: towards +s)."""
+
+    index: int
+    road: Road
+    side: int
+    s_lo: float
+    s_hi: float
+
+    @property
+    def tau(self) -> int:
+        return -self.side  # lanes right of the centre line (side -1) travel towards +s
+
+    @property
+    def heading(self) -> float:
+        return self.road.angle if self.tau > 0 else self.road.angle + math.pi
+
+    @property
+    def dvec(self) -> np.ndarray:
+        return self.road.direction * self.tau
+
+    def pick(self, left, right):
+        return left if self.side > 0 else right
+
+
+def generate_actors(rng, world: World, route: EgoRoute, t_range, centre, config: ActorConfig = ActorConfig(),
+                    tuning: ActorTuning = ActorTuning()):
     """Sample the labelled objects of a scene.
 
     Args:
@@ -332,259 +496,325 @@ def generate_actors(rng, world: World, route: EgoRoute, t_range, centre, config:
         t_range: ``(t0, t1)`` first and last time the scene is rendered at (seconds).
         centre: the ego's position at mid-scene (objects are sampled around it).
         config: densities.
+        tuning: speeds, spacings, clearances and probabilities (:class:`ActorTuning`).
 
     Returns:
         :class:`Actors` (positions at t = 0), collision-free over ``t_range`` and clear of the ego.
     """
     t0, t1 = (float(v) for v in t_range)
-    span = t1 - t0
-    radius = config.radius + route.speed * span / 2
+    radius = config.radius + route.speed * (t1 - t0) / 2
     pool = _Pool()
-    ego_track = pool.track()[0]
+    sc = _Scene(rng, world, route, config, tuning, pool, t0, t1, pool.track()[0])
     # The ego: highest priority, part of its lane's platoon.
     ego_road = world.roads[route.road]
     ego_xy = route.pose(world, 0.0)[0, :2]
-    ego_vel = ego_road.direction * route.speed
-    pool.add([-1], [EGO_SIZE], ego_xy, ego_road.angle, ego_vel, 0, 0, ego_track, 0)
+    pool.add([-1], [EGO_SIZE], ego_xy, ego_road.angle, ego_road.direction * route.speed, 0, 0, sc.ego_track, _P_EGO)
     for i, side, s_lo, s_hi in _road_sides(world, centre, radius):
-        r = world.roads[i]
-        tau = -side  # lanes right of the centre line (side -1) travel towards +s
-        heading = r.angle if tau > 0 else r.angle + math.pi
-        dvec = r.direction * tau
-        # ------------------------------------------------------------ lanes
-        for k in range(r.lanes):
-            u = r.lane_centre(k, side)
-            is_ego_lane = i == route.road and side == -1 and k == route.lane
-            if r.family == 0:
-                speed = route.speed if is_ego_lane else float(rng.uniform(3.0, 13.0))
-                pad = speed * span
-                lo, hi = s_lo - pad, s_hi + pad
-                n = int((hi - lo) / 6) + 2
-                kinds = _draw_mix(rng, _LANE_MIX, n)
-                labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
-                gap_mean = (10 + 1.5 * speed) / max(config.traffic, 1e-3)
-                if is_ego_lane:
-                    s_e = route.s0
-                    fwd, kf = _chain(rng, s_e + EGO_SIZE[0] / 2 + 1.5, hi, 1, unit_len, 2.0, gap_mean)
-                    rest = np.setdiff1d(np.arange(n), kf)
-                    bwd, kb = _chain(rng, s_e - EGO_SIZE[0] / 2 - 1.5, lo, -1, unit_len[rest], 2.0, gap_mean)
-                    centres = np.full(n, np.nan)
-                    centres[kf] = fwd
-                    centres[rest[kb]] = bwd
-                    track = ego_track
-                else:
-                    start = lo if tau > 0 else hi
-                    c_, kk = _chain(rng, start + tau * float(rng.uniform(0, gap_mean)), hi if tau > 0 else lo, tau,
-                                    unit_len, 2.0, gap_mean)
-                    centres = np.full(n, np.nan)
-                    centres[kk] = c_
-                    track = pool.track()[0]
-                s_box = centres[unit] - tau * off  # offsets point backwards along the travel direction
-                ok = np.isfinite(s_box)
-                lab = labels[ok]
-                pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), heading, dvec * speed,
-                         _attr(lab, "moving" if speed > 0.1 else "stopped"), _cycle_variants(lab, np.ones(len(lab), bool)),
-                         track, 1)
+        sd = _Side(i, world.roads[i], side, s_lo, s_hi)
+        for k in range(sd.road.lanes):
+            u = sd.road.lane_centre(k, side)
+            if sd.road.family == 0:
+                _green_lane(sc, sd, u, is_ego_lane=i == route.road and side == -1 and k == route.lane)
             else:
-                zones = _zones(world, i, u, 0, _ZONE_MARGIN + 1.5, _ZONE_MARGIN + 1.5)
-                # Queues behind the stop lines of this lane (its travel direction approaches each zone).
-                stop_fronts = zones[:, 0] if tau > 0 else zones[:, 1]
-                for z, s_stop in enumerate(stop_fronts):
-                    q = int(min(rng.poisson(1.6 * config.traffic), 6))
-                    if q == 0 or not (s_lo - 30 < s_stop < s_hi + 30):
-                        continue
-                    kinds = _draw_mix(rng, _LANE_MIX[:3] + _LANE_MIX[4:5], q)
-                    labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
-                    c_, kk = _chain(rng, s_stop - tau * 0.3, s_stop - tau * 80, -tau, unit_len, 1.0, 1.2)
-                    centres = np.full(q, np.nan)
-                    centres[kk] = c_
-                    s_box = centres[unit] - tau * off
-                    ok = np.isfinite(s_box) & ~_in_zones(s_box - 8, s_box + 8, np.delete(zones, z, 0))
-                    lab = labels[ok]
-                    pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), heading, (0.0, 0.0),
-                             _attr(lab, "stopped"), _cycle_variants(lab, np.ones(ok.sum(), bool)), pool.track()[0], 2)
-                speed = float(rng.uniform(3.0, 11.0))
-                pad = speed * span
-                n = int((s_hi - s_lo + 2 * pad) / 8) + 2
-                kinds = _draw_mix(rng, _LANE_MIX, n)
-                labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
-                gap_mean = (14 + 1.5 * speed) / max(config.traffic, 1e-3)
-                start = (s_lo - pad) if tau > 0 else (s_hi + pad)
-                c_, kk = _chain(rng, start, (s_hi + pad) if tau > 0 else (s_lo - pad), tau, unit_len, 2.0, gap_mean)
-                centres = np.full(n, np.nan)
-                centres[kk] = c_
-                s_box = centres[unit] - tau * off
-                ok = np.isfinite(s_box)
-                s_box = np.where(ok, s_box, 0.0)
-                half = sizes[:, 0] / 2
-                a = s_box + tau * speed * t0
-                b = s_box + tau * speed * t1
-                ok &= ~_in_zones(np.minimum(a, b) - half, np.maximum(a, b) + half, zones)
-                lab = labels[ok]
-                pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), heading, dvec * speed,
-                         _attr(lab, "moving"), _cycle_variants(lab, np.ones(ok.sum(), bool)), pool.track()[0], 3)
-        # --------------------------------------------------------- shoulder
-        kind = r.shoulder_left_kind if side > 0 else r.shoulder_right_kind
-        width = r.shoulder_left if side > 0 else r.shoulder_right
-        u_sh = side * (r.lanes_half + width / 2)
-        other = 1 - r.family
-        zones = _zones(world, i, u_sh, other, _ZONE_MARGIN + 3.0, _ZONE_MARGIN + 3.0)
-        if kind == "parking":
-            n = int((s_hi - s_lo) / 5) + 2
-            kinds = _draw_mix(rng, _PARK_MIX, n)
-            labels = np.array([_C[k] for k in kinds], np.int64)
-            sizes = _sizes(rng, labels)
-            sizes[:, 1] = np.minimum(sizes[:, 1], width + 0.1)
-            c_, kk = _chain(rng, s_lo, s_hi, 1, sizes[:, 0], 0.8, 2.5)
-            lab, sz = labels[kk], sizes[kk]
-            ok = (rng.random(len(kk)) < config.parking) & ~_in_zones(c_ - sz[:, 0] / 2, c_ + sz[:, 0] / 2, zones)
-            if rng.random() < config.work_zones:
-                # A work zone: cones along the lane edge, barriers at both ends, a machine inside.
-                length = float(rng.uniform(14, 32))
-                zs = float(rng.uniform(s_lo + 20, max(s_lo + 21, s_hi - 20 - length)))
-                if not _in_zones([zs - 3], [zs + length + 3], zones)[0]:
-                    ok &= (c_ + sz[:, 0] / 2 < zs - 1.5) | (c_ - sz[:, 0] / 2 > zs + length + 1.5)
-                    cs = np.arange(zs + 1.0, zs + length - 0.5, float(rng.uniform(2.0, 3.5)))
-                    u_c = side * (r.lanes_half + 0.35)
-                    m = len(cs)
-                    cl = np.full(m, _C["traffic_cone"])
-                    pool.add(cl, _sizes(rng, cl), r.point(cs, np.full(m, u_c)), rng.uniform(-3, 3, m), (0.0, 0.0),
-                             0, 0, pool.track(m), 5)
-                    bl = np.full(2, _C["barrier"])
-                    bsz = _sizes(rng, bl)
-                    bsz[:, 1] = np.minimum(bsz[:, 1], width - 0.3)
-                    pool.add(bl, bsz, r.point(np.array([zs, zs + length]), np.full(2, u_sh + side * 0.1)), r.angle,
-                             (0.0, 0.0), 0, int(rng.integers(0, 3)), pool.track(2), 5)
-                    ml = np.array([_C["construction_vehicle" if rng.random() < 0.7 else "truck"]])
-                    msz = _sizes(rng, ml)
-                    msz[:, 0] = np.minimum(msz[:, 0], length - 4)
-                    msz[:, 1] = np.minimum(msz[:, 1], width + 0.2)
-                    pool.add(ml, msz, r.point(np.array([zs + length / 2]), np.array([u_sh + side * 0.15])), heading,
-                             (0.0, 0.0), _attr(ml, "parked"), 0, pool.track()[0], 5)
-            lab, sz, c_ = lab[ok], sz[ok], c_[ok]
-            m = len(lab)
-            yaw = heading + rng.normal(0, 0.02, m)
-            u_p = u_sh + side * rng.uniform(-0.15, 0.15, m) * (width - sz[:, 1]).clip(0, None)
-            pool.add(lab, sz, r.point(c_, u_p), yaw, (0.0, 0.0), _attr(lab, "parked"),
-                     _cycle_variants(lab, np.zeros(m, bool)), pool.track(m), 4)
-        elif kind == "bike":
-            speed = float(rng.uniform(2.5, 6.0))
-            pad = speed * span
-            n = int((s_hi - s_lo + 2 * pad) / 20) + 2
-            labels = np.full(n, _C["bicycle"])
-            sizes = _sizes(rng, labels)
-            sizes[:, 2] = np.maximum(sizes[:, 2], 1.6)  # with rider
-            start = (s_lo - pad) if tau > 0 else (s_hi + pad)
-            c_, kk = _chain(rng, start, (s_hi + pad) if tau > 0 else (s_lo - pad), tau, sizes[:, 0], 3.0,
-                            45 / max(config.pedestrians, 1e-3))
-            sz = sizes[kk]
-            a, b = c_ + tau * speed * t0, c_ + tau * speed * t1
-            ok = ~_in_zones(np.minimum(a, b) - sz[:, 0] / 2, np.maximum(a, b) + sz[:, 0] / 2, zones) | (r.family == 0)
-            m = int(ok.sum())
-            pool.add(labels[kk][ok], sz[ok], r.point(c_[ok], np.full(m, u_sh)), heading, dvec * speed,
-                     _A["cycle.with_rider"], 1, pool.track()[0], 6)
-        # ---------------------------------------------------------- sidewalk
-        walk = r.sidewalk_left if side > 0 else r.sidewalk_right
-        edge = r.edge_left if side > 0 else r.edge_right
-        if walk >= 2.0:
-            kerb_zones = np.zeros((0, 2))
-            if r.family == 1:
-                # Walkers stop at the kerb of green roads: zones are those roads' carriageways.
-                kerb_zones = np.array([iv for b in world.roads if b.family == 0
-                                       for iv in [r.crossing_interval(b, edge + side * walk / 2, b.edge_right - 0.4,
-                                                                      b.edge_left + 0.4)] if iv is not None])
-                kerb_zones = kerb_zones.reshape(-1, 2)
-            offsets = np.arange(1.0, walk - 0.45, 0.95)
-            for off_u in offsets:
-                u_w = edge + side * off_u
-                direction = int(rng.choice([-1, 1]))
-                speed = float(rng.uniform(0.9, 1.6))
-                pad = speed * span
-                n = int((s_hi - s_lo + 2 * pad) / 5) + 2
-                labels = np.full(n, _C["pedestrian"])
-                sizes = _sizes(rng, labels)
-                child = rng.random(n) < 0.08
-                sizes[child] *= np.array([0.8, 0.8, 0.68])
-                start = (s_lo - pad) if direction > 0 else (s_hi + pad)
-                c_, kk = _chain(rng, start, (s_hi + pad) if direction > 0 else (s_lo - pad), direction, sizes[:, 0],
-                                0.8, 40 / max(config.pedestrians, 1e-3))
-                sz, lab = sizes[kk], labels[kk]
-                a, b = c_ + direction * speed * t0, c_ + direction * speed * t1
-                hd = r.angle if direction > 0 else r.angle + math.pi
-                if r.family == 1:
-                    blocked = _in_zones(np.minimum(a, b) - 0.5, np.maximum(a, b) + 0.5, kerb_zones)
-                    inside = _in_zones(c_ - 0.5, c_ + 0.5, kerb_zones)
-                else:
-                    blocked = inside = np.zeros(len(c_), bool)
-                walking = ~blocked
-                m = int(walking.sum())
-                pool.add(lab[walking], sz[walking], r.point(c_[walking], np.full(m, u_w)), hd,
-                         r.direction * direction * speed, _A["pedestrian.moving"], rng.integers(0, 9, m),
-                         pool.track()[0], 7)
-                stand = blocked & ~inside
-                m = int(stand.sum())
-                pool.add(lab[stand], sz[stand], r.point(c_[stand], np.full(m, u_w)), rng.uniform(-math.pi, math.pi, m),
-                         (0.0, 0.0), _A["pedestrian.standing"], rng.integers(0, 9, m), pool.track(m), 8)
-            # Standing pedestrians near the outer edge, and a few cones / barriers at the kerb.
-            n = rng.poisson(config.pedestrians * (s_hi - s_lo) / 90)
-            lab = np.full(n, _C["pedestrian"])
-            sz = _sizes(rng, lab)
-            sitting = rng.random(n) < 0.04
-            sz[sitting, 2] *= 0.7
-            attr = np.where(sitting, _A["pedestrian.sitting_lying_down"], _A["pedestrian.standing"])
-            u_s = edge + side * rng.uniform(0.6, walk - 0.4, n)
-            pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), u_s), rng.uniform(-math.pi, math.pi, n), (0.0, 0.0),
-                     attr, rng.integers(0, 9, n), pool.track(n), 8)
-            n = rng.poisson((s_hi - s_lo) / 120)
-            lab = np.where(rng.random(n) < 0.6, _C["traffic_cone"], _C["barrier"])
-            sz = _sizes(rng, lab)
-            pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), np.full(n, edge + side * 0.45)),
-                     np.where(lab == _C["barrier"], r.angle + math.pi / 2, rng.uniform(-3, 3, n)), (0.0, 0.0), 0,
-                     rng.integers(0, 3, n), pool.track(n), 9)
-            # Parked bicycles along the outer edge of the sidewalk.
-            n = rng.poisson((s_hi - s_lo) / 150)
-            lab = np.full(n, _C["bicycle"])
-            sz = _sizes(rng, lab)
-            sz[:, 2] = np.minimum(sz[:, 2], 1.15)
-            pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), np.full(n, edge + side * (walk - 0.4))),
-                     r.angle + math.pi / 2 + rng.normal(0, 0.1, n), (0.0, 0.0), _A["cycle.without_rider"], 0,
-                     pool.track(n), 8)
-    # ------------------------------------------------------------ car parks
+                _red_lane(sc, sd, u)
+        _shoulder(sc, sd)
+        _sidewalk(sc, sd)
     for lot in world.carparks:
-        if np.hypot(*(np.asarray(lot.centre) - centre)) > radius + 30:
-            continue
-        bc, by, row = lot.bays()
-        n = len(bc)
-        occ = rng.random(n) < rng.uniform(*config.carpark_occupancy)
-        kinds = _draw_mix(rng, (("car", 0.9), ("truck", 0.06), ("motorcycle", 0.04)), n)
-        lab = np.array([_C[k] for k in kinds], np.int64)
-        sz = _sizes(rng, lab)
-        sz[:, 0] = np.minimum(sz[:, 0], 4.95)
-        sz[:, 1] = np.minimum(sz[:, 1], 2.3)
-        flip = np.where(rng.random(n) < 0.3, math.pi, 0.0)
-        yaw = by + flip + rng.normal(0, 0.03, n)
-        pos = bc + rng.normal(0, 0.1, (n, 2))
-        pool.add(lab[occ], sz[occ], pos[occ], yaw[occ], (0.0, 0.0), _attr(lab[occ], "parked"), 0,
-                 pool.track(int(occ.sum())), 4)
-        # A few people walking along the aisle or standing by the cars.
-        m = rng.poisson(2.0 * config.pedestrians)
-        lab = np.full(m, _C["pedestrian"])
-        sz = _sizes(rng, lab)
-        a = rng.uniform(-lot.length / 2 + 1, lot.length / 2 - 1, m)
-        b = rng.uniform(-1.5, 1.5, m) + (lot.depth / 2 - 5.0 - 6.5 / 2 if lot.rows == 2 else -lot.depth / 2 + 3.25)
-        c, s = math.cos(lot.yaw), math.sin(lot.yaw)
-        p = np.stack([lot.centre[0] + a * c - b * s, lot.centre[1] + a * s + b * c], -1)
-        dirn = np.where(rng.random(m) < 0.5, 1.0, -1.0)
-        speed = rng.uniform(0.6, 1.2, m)
-        # Walk along the aisle only if the walk stays inside the lot for the whole scene.
-        ends = a[:, None] + dirn[:, None] * speed[:, None] * np.array([t0, t1])[None]
-        walking = (rng.random(m) < 0.6) & (np.abs(ends) < lot.length / 2 - 0.5).all(1)
-        speed = speed * walking
-        hd = np.where(walking, lot.yaw + np.where(dirn > 0, 0.0, math.pi), rng.uniform(-math.pi, math.pi, m))
-        vel = np.stack([np.cos(hd), np.sin(hd)], -1) * speed[:, None]
-        pool.add(lab, sz, p, hd, vel, np.where(walking, _A["pedestrian.moving"], _A["pedestrian.standing"]),
-                 rng.integers(0, 9, m), pool.track(m), 8)
+        if np.hypot(*(np.asarray(lot.centre) - centre)) <= radius + tuning.carpark_reach:
+            _carpark(sc, lot)
     return _resolve(rng, pool, t0, t1, config.clearance)
+
+
+def _green_lane(sc: _Scene, sd: _Side, u: float, is_ego_lane: bool):
+    """A family-0 lane: one platoon at the lane's speed (the ego's lane: the ego's platoon, at its speed)."""
+    rng, T, r, tau = sc.rng, sc.tuning, sd.road, sd.tau
+    speed = sc.route.speed if is_ego_lane else float(rng.uniform(*T.green_speed))
+    pad = speed * sc.span
+    lo, hi = sd.s_lo - pad, sd.s_hi + pad
+    n = int((hi - lo) / T.green_draw_spacing) + 2
+    kinds = _draw_mix(rng, T.lane_mix, n)
+    labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
+    gap_mean = (T.green_gap + T.gap_per_speed * speed) / max(sc.config.traffic, T.density_floor)
+    centres = np.full(n, np.nan)
+    if is_ego_lane:
+        s_e = sc.route.s0
+        fwd, kf = _chain(rng, s_e + EGO_SIZE[0] / 2 + T.ego_gap, hi, 1, unit_len, T.platoon_gap_min, gap_mean)
+        rest = np.setdiff1d(np.arange(n), kf)
+        bwd, kb = _chain(rng, s_e - EGO_SIZE[0] / 2 - T.ego_gap, lo, -1, unit_len[rest], T.platoon_gap_min,
+                         gap_mean)
+        centres[kf] = fwd
+        centres[rest[kb]] = bwd
+        track = sc.ego_track
+    else:
+        start = lo if tau > 0 else hi
+        c_, kk = _chain(rng, start + tau * float(rng.uniform(0, gap_mean)), hi if tau > 0 else lo, tau,
+                        unit_len, T.platoon_gap_min, gap_mean)
+        centres[kk] = c_
+        track = sc.pool.track()[0]
+    s_box = centres[unit] - tau * off  # offsets point backwards along the travel direction
+    ok = np.isfinite(s_box)
+    lab = labels[ok]
+    sc.pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), sd.heading, sd.dvec * speed,
+                _attr(lab, "moving" if speed > T.moving_speed else "stopped"),
+                _cycle_variants(lab, np.ones(len(lab), bool)), track, _P_GREEN)
+
+
+def _red_lane(sc: _Scene, sd: _Side, u: float):
+    """A family-1 lane: queues behind its stop lines, and a platoon that stays clear of every crossing."""
+    rng, T, r, tau = sc.rng, sc.tuning, sd.road, sd.tau
+    s_lo, s_hi = sd.s_lo, sd.s_hi
+    zones = _zones(sc.world, sd.index, u, 0, _ZONE_MARGIN + T.queue_zone_pad, _ZONE_MARGIN + T.queue_zone_pad)
+    # Queues behind the stop lines of this lane (its travel direction approaches each zone).
+    stop_fronts = zones[:, 0] if tau > 0 else zones[:, 1]
+    for z, s_stop in enumerate(stop_fronts):
+        q = int(min(rng.poisson(T.queue_rate * sc.config.traffic), T.queue_max))
+        if q == 0 or not (s_lo - T.queue_reach < s_stop < s_hi + T.queue_reach):
+            continue
+        kinds = _draw_mix(rng, T.queue_mix, q)
+        labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
+        c_, kk = _chain(rng, s_stop - tau * T.queue_stop_gap, s_stop - tau * T.queue_length, -tau, unit_len,
+                        T.queue_gap_min, T.queue_gap_mean)
+        centres = np.full(q, np.nan)
+        centres[kk] = c_
+        s_box = centres[unit] - tau * off
+        ok = np.isfinite(s_box) & ~_in_zones(s_box - T.queue_clear, s_box + T.queue_clear, np.delete(zones, z, 0))
+        lab = labels[ok]
+        sc.pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), sd.heading, (0.0, 0.0),
+                    _attr(lab, "stopped"), _cycle_variants(lab, np.ones(ok.sum(), bool)), sc.pool.track()[0],
+                    _P_QUEUE)
+    # A moving platoon: only the units whose whole swept stretch stays out of the crossings.
+    speed = float(rng.uniform(*T.red_speed))
+    pad = speed * sc.span
+    n = int((s_hi - s_lo + 2 * pad) / T.red_draw_spacing) + 2
+    kinds = _draw_mix(rng, T.lane_mix, n)
+    labels, sizes, unit, off, unit_len = _units(rng, kinds, r.lane_width)
+    gap_mean = (T.red_gap + T.gap_per_speed * speed) / max(sc.config.traffic, T.density_floor)
+    start = (s_lo - pad) if tau > 0 else (s_hi + pad)
+    c_, kk = _chain(rng, start, (s_hi + pad) if tau > 0 else (s_lo - pad), tau, unit_len, T.platoon_gap_min,
+                    gap_mean)
+    centres = np.full(n, np.nan)
+    centres[kk] = c_
+    s_box = centres[unit] - tau * off
+    ok = np.isfinite(s_box)
+    s_box = np.where(ok, s_box, 0.0)
+    half = sizes[:, 0] / 2
+    a = s_box + tau * speed * sc.t0
+    b = s_box + tau * speed * sc.t1
+    ok &= ~_in_zones(np.minimum(a, b) - half, np.maximum(a, b) + half, zones)
+    lab = labels[ok]
+    sc.pool.add(lab, sizes[ok], r.point(s_box[ok], np.full(ok.sum(), u)), sd.heading, sd.dvec * speed,
+                _attr(lab, "moving"), _cycle_variants(lab, np.ones(ok.sum(), bool)), sc.pool.track()[0], _P_RED)
+
+
+def _shoulder(sc: _Scene, sd: _Side):
+    """The shoulder of a road side: a parking lane (maybe with a work zone), a bike lane, or nothing."""
+    r, T = sd.road, sc.tuning
+    kind = sd.pick(r.shoulder_left_kind, r.shoulder_right_kind)
+    width = sd.pick(r.shoulder_left, r.shoulder_right)
+    u_sh = sd.side * (r.lanes_half + width / 2)
+    pad = _ZONE_MARGIN + T.shoulder_zone_pad
+    zones = _zones(sc.world, sd.index, u_sh, 1 - r.family, pad, pad)
+    if kind == "parking":
+        _parking_lane(sc, sd, width, u_sh, zones)
+    elif kind == "bike":
+        _bike_lane(sc, sd, u_sh, zones)
+
+
+def _parking_lane(sc: _Scene, sd: _Side, width: float, u_sh: float, zones: np.ndarray):
+    """Parked vehicles and cycles along the shoulder, clear of the crossings (and of a work zone)."""
+    rng, T, r = sc.rng, sc.tuning, sd.road
+    n = int((sd.s_hi - sd.s_lo) / T.park_draw_spacing) + 2
+    kinds = _draw_mix(rng, T.park_mix, n)
+    labels = np.array([_C[k] for k in kinds], np.int64)
+    sizes = _sizes(rng, labels)
+    sizes[:, 1] = np.minimum(sizes[:, 1], width + T.park_width_slack)
+    c_, kk = _chain(rng, sd.s_lo, sd.s_hi, 1, sizes[:, 0], T.park_gap_min, T.park_gap_mean)
+    lab, sz = labels[kk], sizes[kk]
+    ok = (rng.random(len(kk)) < sc.config.parking) & ~_in_zones(c_ - sz[:, 0] / 2, c_ + sz[:, 0] / 2, zones)
+    if rng.random() < sc.config.work_zones:
+        ok &= _work_zone(sc, sd, width, u_sh, zones, c_, sz)
+    lab, sz, c_ = lab[ok], sz[ok], c_[ok]
+    m = len(lab)
+    yaw = sd.heading + rng.normal(0, T.park_yaw_noise, m)
+    u_p = u_sh + sd.side * rng.uniform(-T.park_u_jitter, T.park_u_jitter, m) * (width - sz[:, 1]).clip(0, None)
+    sc.pool.add(lab, sz, r.point(c_, u_p), yaw, (0.0, 0.0), _attr(lab, "parked"),
+                _cycle_variants(lab, np.zeros(m, bool)), sc.pool.track(m), _P_PARKED)
+
+
+def _work_zone(sc: _Scene, sd: _Side, width: float, u_sh: float, zones: np.ndarray, c_: np.ndarray,
+               sz: np.ndarray) -> np.ndarray:
+    """A work zone on a parking lane: cones along the lane edge, barriers at both ends, a machine inside.
+
+    Returns the (n,) mask of the parked candidates (centres ``c_``, sizes ``sz``) that stay clear of it
+    (all True when the drawn zone would come too close to a crossing and is left out).
+    """
+    rng, T, r, pool, side = sc.rng, sc.tuning, sd.road, sc.pool, sd.side
+    length = float(rng.uniform(*T.work_zone_length))
+    zs = float(rng.uniform(sd.s_lo + T.work_zone_clear, max(sd.s_lo + (T.work_zone_clear + 1.0),
+                                                              sd.s_hi - T.work_zone_clear - length)))
+    if _in_zones([zs - T.work_zone_buffer], [zs + length + T.work_zone_buffer], zones)[0]:
+        return np.ones(len(c_), bool)
+    clear = ((c_ + sz[:, 0] / 2 < zs - T.work_zone_park_gap)
+             | (c_ - sz[:, 0] / 2 > zs + length + T.work_zone_park_gap))
+    cs = np.arange(zs + T.cone_start, zs + length - T.cone_end, float(rng.uniform(*T.cone_spacing)))
+    u_c = side * (r.lanes_half + T.cone_u)
+    m = len(cs)
+    cl = np.full(m, _C["traffic_cone"])
+    pool.add(cl, _sizes(rng, cl), r.point(cs, np.full(m, u_c)), rng.uniform(-T.cone_yaw, T.cone_yaw, m),
+             (0.0, 0.0), 0, 0, pool.track(m), _P_WORK)
+    bl = np.full(2, _C["barrier"])
+    bsz = _sizes(rng, bl)
+    bsz[:, 1] = np.minimum(bsz[:, 1], width - T.barrier_width_margin)
+    pool.add(bl, bsz, r.point(np.array([zs, zs + length]), np.full(2, u_sh + side * T.barrier_u)), r.angle,
+             (0.0, 0.0), 0, int(rng.integers(0, T.barrier_styles)), pool.track(2), _P_WORK)
+    ml = np.array([_C["construction_vehicle" if rng.random() < T.machine_cv_p else "truck"]])
+    msz = _sizes(rng, ml)
+    msz[:, 0] = np.minimum(msz[:, 0], length - T.machine_length_margin)
+    msz[:, 1] = np.minimum(msz[:, 1], width + T.machine_width_slack)
+    pool.add(ml, msz, r.point(np.array([zs + length / 2]), np.array([u_sh + side * T.machine_u])), sd.heading,
+             (0.0, 0.0), _attr(ml, "parked"), 0, pool.track()[0], _P_WORK)
+    return clear
+
+
+def _bike_lane(sc: _Scene, sd: _Side, u_sh: float, zones: np.ndarray):
+    """Cyclists riding the bike lane as one platoon (on red roads: only those that stay clear of crossings)."""
+    rng, T, r, tau = sc.rng, sc.tuning, sd.road, sd.tau
+    s_lo, s_hi = sd.s_lo, sd.s_hi
+    speed = float(rng.uniform(*T.bike_speed))
+    pad = speed * sc.span
+    n = int((s_hi - s_lo + 2 * pad) / T.bike_draw_spacing) + 2
+    labels = np.full(n, _C["bicycle"])
+    sizes = _sizes(rng, labels)
+    sizes[:, 2] = np.maximum(sizes[:, 2], T.rider_height)  # with rider
+    start = (s_lo - pad) if tau > 0 else (s_hi + pad)
+    c_, kk = _chain(rng, start, (s_hi + pad) if tau > 0 else (s_lo - pad), tau, sizes[:, 0], T.bike_gap_min,
+                    T.bike_gap_mean / max(sc.config.pedestrians, T.density_floor))
+    sz = sizes[kk]
+    a, b = c_ + tau * speed * sc.t0, c_ + tau * speed * sc.t1
+    ok = ~_in_zones(np.minimum(a, b) - sz[:, 0] / 2, np.maximum(a, b) + sz[:, 0] / 2, zones) | (r.family == 0)
+    m = int(ok.sum())
+    sc.pool.add(labels[kk][ok], sz[ok], r.point(c_[ok], np.full(m, u_sh)), sd.heading, sd.dvec * speed,
+                _A["cycle.with_rider"], 1, sc.pool.track()[0], _P_BIKE)
+
+
+def _sidewalk(sc: _Scene, sd: _Side):
+    """Walking lanes of pedestrians, then standing pedestrians, kerb objects and parked bicycles."""
+    r, T = sd.road, sc.tuning
+    walk = sd.pick(r.sidewalk_left, r.sidewalk_right)
+    edge = sd.pick(r.edge_left, r.edge_right)
+    if walk < T.sidewalk_min_width:
+        return
+    kerb_zones = np.zeros((0, 2))
+    if r.family == 1:
+        # Walkers stop at the kerb of green roads: zones are those roads' carriageways.
+        u_mid = edge + sd.side * walk / 2
+        kerb_zones = np.array([iv for b in sc.world.roads if b.family == 0
+                               for iv in [r.crossing_interval(b, u_mid, b.edge_right - T.kerb_inset,
+                                                              b.edge_left + T.kerb_inset)] if iv is not None])
+        kerb_zones = kerb_zones.reshape(-1, 2)
+    for off_u in np.arange(T.walk_lane_first, walk - T.walk_lane_margin, T.walk_lane_step):
+        _walk_lane(sc, sd, edge + sd.side * off_u, kerb_zones)
+    _sidewalk_extras(sc, sd, walk, edge)
+
+
+def _walk_lane(sc: _Scene, sd: _Side, u_w: float, kerb_zones: np.ndarray):
+    """One walking lane: a platoon of walkers; on red roads those that would walk into a green road wait."""
+    rng, T, r = sc.rng, sc.tuning, sd.road
+    s_lo, s_hi = sd.s_lo, sd.s_hi
+    direction = int(rng.choice([-1, 1]))
+    speed = float(rng.uniform(*T.walk_speed))
+    pad = speed * sc.span
+    n = int((s_hi - s_lo + 2 * pad) / T.walk_draw_spacing) + 2
+    labels = np.full(n, _C["pedestrian"])
+    sizes = _sizes(rng, labels)
+    child = rng.random(n) < T.child_p
+    sizes[child] *= np.array(T.child_scale)
+    start = (s_lo - pad) if direction > 0 else (s_hi + pad)
+    c_, kk = _chain(rng, start, (s_hi + pad) if direction > 0 else (s_lo - pad), direction, sizes[:, 0],
+                    T.walk_gap_min, T.walk_gap_mean / max(sc.config.pedestrians, T.density_floor))
+    sz, lab = sizes[kk], labels[kk]
+    a, b = c_ + direction * speed * sc.t0, c_ + direction * speed * sc.t1
+    hd = r.angle if direction > 0 else r.angle + math.pi
+    if r.family == 1:
+        blocked = _in_zones(np.minimum(a, b) - T.kerb_wait, np.maximum(a, b) + T.kerb_wait, kerb_zones)
+        inside = _in_zones(c_ - T.kerb_wait, c_ + T.kerb_wait, kerb_zones)
+    else:
+        blocked = inside = np.zeros(len(c_), bool)
+    walking = ~blocked
+    m = int(walking.sum())
+    sc.pool.add(lab[walking], sz[walking], r.point(c_[walking], np.full(m, u_w)), hd,
+                r.direction * direction * speed, _A["pedestrian.moving"], rng.integers(0, T.ped_styles, m),
+                sc.pool.track()[0], _P_WALK)
+    stand = blocked & ~inside
+    m = int(stand.sum())
+    sc.pool.add(lab[stand], sz[stand], r.point(c_[stand], np.full(m, u_w)), rng.uniform(-math.pi, math.pi, m),
+                (0.0, 0.0), _A["pedestrian.standing"], rng.integers(0, T.ped_styles, m), sc.pool.track(m),
+                _P_STAND)
+
+
+def _sidewalk_extras(sc: _Scene, sd: _Side, walk: float, edge: float):
+    """Standing pedestrians near the outer edge, a few cones / barriers at the kerb, parked bicycles."""
+    rng, T, r, pool, side = sc.rng, sc.tuning, sd.road, sc.pool, sd.side
+    s_lo, s_hi = sd.s_lo, sd.s_hi
+    n = rng.poisson(sc.config.pedestrians * (s_hi - s_lo) / T.stand_spacing)
+    lab = np.full(n, _C["pedestrian"])
+    sz = _sizes(rng, lab)
+    sitting = rng.random(n) < T.sitting_p
+    sz[sitting, 2] *= T.sitting_height
+    attr = np.where(sitting, _A["pedestrian.sitting_lying_down"], _A["pedestrian.standing"])
+    u_s = edge + side * rng.uniform(T.stand_u_inner, walk - T.stand_u_outer, n)
+    pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), u_s), rng.uniform(-math.pi, math.pi, n), (0.0, 0.0),
+             attr, rng.integers(0, T.ped_styles, n), pool.track(n), _P_STAND)
+    n = rng.poisson((s_hi - s_lo) / T.kerb_object_spacing)
+    lab = np.where(rng.random(n) < T.kerb_cone_p, _C["traffic_cone"], _C["barrier"])
+    sz = _sizes(rng, lab)
+    pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), np.full(n, edge + side * T.kerb_object_u)),
+             np.where(lab == _C["barrier"], r.angle + math.pi / 2, rng.uniform(-T.cone_yaw, T.cone_yaw, n)),
+             (0.0, 0.0), 0, rng.integers(0, T.barrier_styles, n), pool.track(n), _P_KERB)
+    # Parked bicycles along the outer edge of the sidewalk.
+    n = rng.poisson((s_hi - s_lo) / T.parked_cycle_spacing)
+    lab = np.full(n, _C["bicycle"])
+    sz = _sizes(rng, lab)
+    sz[:, 2] = np.minimum(sz[:, 2], T.parked_cycle_height)
+    pool.add(lab, sz, r.point(rng.uniform(s_lo, s_hi, n), np.full(n, edge + side * (walk - T.parked_cycle_u))),
+             r.angle + math.pi / 2 + rng.normal(0, T.parked_cycle_yaw_noise, n), (0.0, 0.0),
+             _A["cycle.without_rider"], 0, pool.track(n), _P_STAND)
+
+
+def _carpark(sc: _Scene, lot: CarPark):
+    """Vehicles in a lot's bays, and a few people walking along the aisle or standing by the cars."""
+    rng, T, pool, config = sc.rng, sc.tuning, sc.pool, sc.config
+    bc, by, _ = lot.bays()
+    n = len(bc)
+    occ = rng.random(n) < rng.uniform(*config.carpark_occupancy)
+    kinds = _draw_mix(rng, T.carpark_mix, n)
+    lab = np.array([_C[k] for k in kinds], np.int64)
+    sz = _sizes(rng, lab)
+    sz[:, 0] = np.minimum(sz[:, 0], T.bay_max_length)
+    sz[:, 1] = np.minimum(sz[:, 1], T.bay_max_width)
+    flip = np.where(rng.random(n) < T.bay_flip_p, math.pi, 0.0)
+    yaw = by + flip + rng.normal(0, T.bay_yaw_noise, n)
+    pos = bc + rng.normal(0, T.bay_pos_noise, (n, 2))
+    pool.add(lab[occ], sz[occ], pos[occ], yaw[occ], (0.0, 0.0), _attr(lab[occ], "parked"), 0,
+             pool.track(int(occ.sum())), _P_PARKED)
+    m = rng.poisson(T.lot_peds * config.pedestrians)
+    lab = np.full(m, _C["pedestrian"])
+    sz = _sizes(rng, lab)
+    a = rng.uniform(-lot.length / 2 + T.aisle_end_margin, lot.length / 2 - T.aisle_end_margin, m)
+    aisle = lot.depth / 2 - _BAY_DEPTH - _AISLE / 2 if lot.rows == 2 else -lot.depth / 2 + _AISLE / 2
+    b = rng.uniform(-T.aisle_spread, T.aisle_spread, m) + aisle
+    c, s = math.cos(lot.yaw), math.sin(lot.yaw)
+    p = np.stack([lot.centre[0] + a * c - b * s, lot.centre[1] + a * s + b * c], -1)
+    dirn = np.where(rng.random(m) < 0.5, 1.0, -1.0)
+    speed = rng.uniform(*T.aisle_speed, m)
+    # Walk along the aisle only if the walk stays inside the lot for the whole scene.
+    ends = a[:, None] + dirn[:, None] * speed[:, None] * np.array([sc.t0, sc.t1])[None]
+    walking = (rng.random(m) < T.aisle_walk_p) & (np.abs(ends) < lot.length / 2 - T.aisle_walk_margin).all(1)
+    speed = speed * walking
+    hd = np.where(walking, lot.yaw + np.where(dirn > 0, 0.0, math.pi), rng.uniform(-math.pi, math.pi, m))
+    vel = np.stack([np.cos(hd), np.sin(hd)], -1) * speed[:, None]
+    pool.add(lab, sz, p, hd, vel, np.where(walking, _A["pedestrian.moving"], _A["pedestrian.standing"]),
+             rng.integers(0, T.ped_styles, m), pool.track(m), _P_STAND)
 
 
 def _resolve(rng, pool: _Pool, t0: float, t1: float, clearance: float) -> Actors:

@@ -133,6 +133,47 @@ def box_albedo(kinds, variants, faces, local, sizes, colour, colour2, seeds, det
     return albedo, retro
 
 
+class _Surface:
+    """The points of one :func:`box_albedo` call being painted: face coordinates, and albedo / retro (in place).
+
+    ``xr`` / ``yr`` are in [-1, 1] along the heading / to the left, ``zr`` in [0, 1] from the bottom; ``xm``,
+    ``zm`` the same in metres (``zm`` from the bottom); ``along`` metres along the face hit (window grids,
+    stripes, grain).
+    """
+
+    def __init__(self, kinds, variants, faces, local, sizes, colour, colour2, seeds, albedo, retro):
+        self.kinds, self.variants, self.local, self.sizes, self.seeds = kinds, variants, local, sizes, seeds
+        self.colour, self.colour2, self.albedo, self.retro = colour, colour2, albedo, retro
+        half = sizes / 2
+        self.yr = local[:, 1] / half[:, 1]  # [-1, 1] to the left
+        self.zr = (local[:, 2] + half[:, 2]) / sizes[:, 2]  # [0, 1] from the bottom
+        self.xr = local[:, 0] / half[:, 0]  # [-1, 1] along the heading
+        self.xm = local[:, 0]
+        self.zm = local[:, 2] + half[:, 2]
+        self.faces = faces
+        self.side = (faces == 2) | (faces == 3)
+        self.front, self.back, self.top = faces == 0, faces == 1, faces == 4
+        self.ends = self.front | self.back
+        self.along = np.where(self.side, local[:, 0], local[:, 1])
+
+    def paint(self, mask, rgb, r=None):
+        if np.any(mask):
+            self.albedo[mask] = rgb if np.ndim(rgb) == 1 else rgb[mask]
+            if r is not None:
+                self.retro[mask] = r
+
+    def lights(self, m, low, high):
+        """Headlights, tail lights and number plates on the front / back faces of a vehicle part."""
+        zr, yr = self.zr, self.yr
+        band = (zr > low) & (zr < high) & (np.abs(yr) > 0.6) & (np.abs(yr) < 0.93)
+        self.paint(m & self.front & band, _HEADLIGHT, 0.9)
+        self.paint(m & self.back & band, _TAILLIGHT, 0.9)
+        self.paint(m & self.ends & (zr > low - 0.28) & (zr < low - 0.08) & (np.abs(yr) < 0.22), _PLATE, 1.0)
+
+    def wheels(self, axles, radius):
+        return self.side & _wheels(self.xm, self.zm, self.sizes[:, 0], axles, radius)
+
+
 def _albedo_of_kind(kinds, variants, faces, local, sizes, colour, colour2, seeds, detail):
     """:func:`box_albedo` for the points of one kind (arguments as there)."""
     P = len(kinds)
@@ -142,162 +183,186 @@ def _albedo_of_kind(kinds, variants, faces, local, sizes, colour, colour2, seeds
     retro = np.zeros(P, np.float32)
     if P == 0:
         return albedo, retro
-    half = sizes / 2
-    yr = local[:, 1] / half[:, 1]  # [-1, 1] to the left
-    zr = (local[:, 2] + half[:, 2]) / sizes[:, 2]  # [0, 1] from the bottom
-    xr = local[:, 0] / half[:, 0]  # [-1, 1] along the heading
-    xm = local[:, 0]
-    zm = local[:, 2] + half[:, 2]
-    side = (faces == 2) | (faces == 3)
-    front, back, top = faces == 0, faces == 1, faces == 4
-    ends = front | back
-    # Along-face coordinate in metres (window grids, stripes, grain).
-    along = np.where(side, local[:, 0], local[:, 1])
+    s = _Surface(kinds, variants, faces, local, sizes, colour, colour2, seeds, albedo, retro)
     if detail:
-        albedo *= (1 + 0.1 * (value_noise(along * 3.0, local[:, 2] * 3.0, seeds) - 0.5))[:, None]
-    K = KIND_INDEX
-
-    def paint(mask, rgb, r=None):
-        if np.any(mask):
-            albedo[mask] = rgb if np.ndim(rgb) == 1 else rgb[mask]
-            if r is not None:
-                retro[mask] = r
-
-    def lights(m, low, high):
-        """Headlights, tail lights and number plates on the front / back faces of a vehicle part."""
-        band = (zr > low) & (zr < high) & (np.abs(yr) > 0.6) & (np.abs(yr) < 0.93)
-        paint(m & front & band, _HEADLIGHT, 0.9)
-        paint(m & back & band, _TAILLIGHT, 0.9)
-        paint(m & ends & (zr > low - 0.28) & (zr < low - 0.08) & (np.abs(yr) < 0.22), _PLATE, 1.0)
-
-    # Vehicle bodies: darker sills, wheels on the sides, lights, dark underside.
-    m = kinds == K["car_body"]
-    if np.any(m):
-        paint(m & (zr < 0.18), albedo * 0.45)
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (0.64, -0.64), 0.33), _TYRE)
-        lights(m, 0.6, 0.8)
-        paint(m & front & (zr < 0.45) & (np.abs(yr) < 0.55), albedo * 0.35)  # grille
-    m = kinds == K["car_cabin"]
-    if np.any(m):
-        pillar = (np.abs(xr) > 0.86) | (np.abs(xr + 0.1) < 0.06)
-        paint(m & side & (zr < 0.82) & ~pillar, _GLASS)
-        paint(m & ends & (zr < 0.85) & (np.abs(yr) < 0.9), _GLASS)
-    m = kinds == K["truck_cab"]
-    if np.any(m):
-        paint(m & side & (zr > 0.6) & (zr < 0.88) & (xr > -0.5), _GLASS)
-        paint(m & front & (zr > 0.55) & (zr < 0.88) & (np.abs(yr) < 0.9), _GLASS)
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (0.1,), 0.48), _TYRE)
-        lights(m, 0.3, 0.4)
-        paint(m & (zr < 0.12), albedo * 0.4)
-    m = kinds == K["truck_cargo"]
-    if np.any(m):
-        paint(m & side & (zr > 0.12) & (zr < 0.16), np.array([0.8, 0.2, 0.1], np.float32), 0.8)
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (-0.5, -0.8), 0.48), _TYRE)
-        paint(m & back & (zr > 0.2) & (np.abs(yr) < 0.02), _DARK)  # door seam
-        lights(m, 0.12, 0.2)
-    m = kinds == K["bus"]
-    if np.any(m):
-        pillar = np.abs(((along + 0.6) % 1.4) - 0.7) < 0.08
-        paint(m & side & (zr > 0.42) & (zr < 0.85) & (np.abs(xr) < 0.93) & ~pillar, _GLASS)
-        paint(m & side & (zr > 0.3) & (zr < 0.36), colour2)
-        paint(m & side & (faces == 3) & (xr > 0.75) & (zr < 0.85), _GLASS * 1.4)  # door (kerb side)
-        paint(m & front & (zr > 0.3) & (zr < 0.9) & (np.abs(yr) < 0.9), _GLASS)
-        paint(m & back & (zr > 0.55) & (zr < 0.85) & (np.abs(yr) < 0.8), _GLASS)
-        paint(m & (zr < 0.1), albedo * 0.4)
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (0.62, -0.55), 0.5), _TYRE)
-        lights(m, 0.14, 0.22)
-    m = kinds == K["trailer"]
-    if np.any(m):
-        paint(m & side & (zr > 0.16) & (zr < 0.2), np.array([0.85, 0.2, 0.1], np.float32), 0.8)
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (-0.62, -0.8), 0.45), _TYRE)
-        paint(m & (zr < 0.12), _DARK)
-        paint(m & back & (zr > 0.2) & (np.abs(yr) < 0.02), _DARK)
-        lights(m, 0.15, 0.22)
-    m = kinds == K["cv_body"]
-    if np.any(m):
-        paint(m & side & _wheels(xm, zm, sizes[:, 0], (0.6, -0.6), 0.62), _TYRE)
-        paint(m & (zr < 0.15), _DARK)
-        paint(m & side & (zr > 0.8) & (zr < 0.9), np.array([0.1, 0.1, 0.1], np.float32))
-        lights(m, 0.6, 0.75)
-    m = kinds == K["cv_cab"]
-    if np.any(m):
-        paint(m & (side | ends) & (zr > 0.3) & (zr < 0.85) & (np.abs(xr) < 0.85) & (np.abs(yr) < 0.85), _GLASS)
-    m = kinds == K["cv_boom"]
-    if np.any(m):
-        stripe = ((along + local[:, 2]) % 0.8) < 0.4
-        paint(m & stripe, _DARK)
-    m = kinds == K["barrier"]
-    if np.any(m):
-        striped = variants == 0
-        stripe = ((local[:, 1] + local[:, 2] * 1.0) % 1.0) < 0.5
-        paint(m & striped & stripe & ~top, np.array([0.92, 0.92, 0.9], np.float32), 0.9)
-        paint(m & striped & (zr < 0.1), _DARK)
-        paint(m & ~striped & (zr > 0.85), albedo * 0.85)
-        paint(m & (variants == 2) & side & (zr > 0.6) & (zr < 0.75), np.array([0.9, 0.9, 0.9], np.float32), 1.0)
-    m = kinds == K["cycle_frame"]
-    if np.any(m):
-        wheel = _wheels(xm, zm, sizes[:, 0], (0.62, -0.62), np.minimum(0.34, sizes[:, 2] * 0.45))
-        paint(m & ~wheel & (zr < 0.6), albedo * 0.5)
-        paint(m & wheel, _TYRE)
-        paint(m & back & (zr > 0.5) & (zr < 0.7) & (np.abs(yr) < 0.5), _TAILLIGHT, 0.9)
-        paint(m & front & (zr > 0.6) & (zr < 0.8) & (np.abs(yr) < 0.5), _HEADLIGHT, 0.9)
-    m = kinds == K["handlebar"]
-    if np.any(m):
-        paint(m, _DARK * 2)
-    m = kinds == K["rider"]
-    if np.any(m):
-        paint(m, colour2)
-    m = kinds == K["head"]
-    if np.any(m):
-        paint(m, _SKIN)
-        paint(m & (top | back | (side & (xr < 0.2)) | (zr > 0.7)), _HAIR)
-        paint(m & (variants % 4 == 1), np.array([0.85, 0.85, 0.82], np.float32))  # helmet
-    m = kinds == K["ped_legs"]
-    if np.any(m):
-        paint(m, colour2)
-        paint(m & (zr < 0.08), _DARK)  # shoes
-        paint(m & (side | ends) & (np.abs(np.where(side, xr, yr)) < 0.12) & (zr > 0.1), colour2 * 0.6)  # gap
-    m = kinds == K["ped_torso"]
-    if np.any(m):
-        paint(m & (zr < 0.1) & ((variants % 3) == 0), colour2 * 0.5)  # belt
-        paint(m & side & (zr < 0.8), albedo * 0.85)  # arms in shadow-ish tone
-        paint(m & back & ((variants % 5) == 2) & (zr > 0.2) & (np.abs(yr) < 0.6), np.array([0.1, 0.1, 0.12],
-                                                                                         np.float32))  # backpack
-    m = kinds == K["cone_base"]
-    if np.any(m):
-        paint(m, _DARK)
-    m = kinds == K["cone_body"]
-    if np.any(m):
-        paint(m & (((zr > 0.5) & (zr < 0.7)) | ((zr > 0.22) & (zr < 0.35))), np.array([0.95, 0.95, 0.95],
-                                                                                      np.float32), 1.0)
-
-    m = kinds == K["building"]
-    if np.any(m):
-        # Windows on a grid of floors (3.2 m) and bays (2.8 m, phase per instance) on the walls.
-        walls = ~top & (faces != 5)
-        phase = (seeds % 97).astype(np.float32) * 0.03
-        fz = zm % 3.2
-        fa = (along + phase) % 2.8
-        ground_floor = zm < 3.2
-        window = walls & ~ground_floor & (fz > 0.9) & (fz < 2.4) & (fa > 0.6) & (fa < 2.2)
-        cell_a, cell_z = np.floor((along + phase) / 2.8), np.floor(zm / 3.2)
-        lit = hash01(cell_a, cell_z, seeds) > 0.85
-        glass = _GLASS + (hash01(cell_a, cell_z, seeds + 7) * 0.15)[:, None]
-        paint(m & window & ~lit, glass)
-        paint(m & window & lit, np.array([0.55, 0.5, 0.35], np.float32))
-        shop = walls & ground_floor & (zm > 0.4) & (zm < 2.6) & (((along + phase) % 6.0) > 1.0)
-        paint(m & shop & (variants % 2 == 0), glass * 1.3)
-        paint(m & walls & (zm < 0.4), albedo * 0.6)
-        paint(m & walls & (np.abs(zm - 3.2) < 0.15) & (variants % 3 == 0), albedo * 0.7)  # cornice
-        paint(m & top, colour2)
-
-    m = kinds == K["canopy"]
-    if np.any(m):
-        leaf = fbm(local[:, 0] * 2 + local[:, 2], local[:, 1] * 2 - local[:, 2], seeds, (1.5, 0.6, 0.25))
-        albedo[m] = colour[m] * (1 + 1.2 * leaf[m])[:, None]
-    m = kinds == K["trunk"]
-    if np.any(m):
-        bark = fbm(along * 8, local[:, 2] * 2, seeds, (1.0, 0.3))
-        albedo[m] = colour[m] * (1 + 1.0 * bark[m])[:, None]
+        albedo *= (1 + 0.1 * (value_noise(s.along * 3.0, local[:, 2] * 3.0, seeds) - 0.5))[:, None]
+    for k in np.unique(kinds):
+        _PAINTERS[KINDS[k]](s, kinds == k)
     np.clip(albedo, 0.0, 1.0, out=albedo)
     return albedo, retro
+
+
+# ------------------------------------------------------------------ vehicles
+def _car_body(s: _Surface, m):
+    """Darker sills, wheels on the sides, lights, a grille."""
+    zr, yr = s.zr, s.yr
+    s.paint(m & (zr < 0.18), s.albedo * 0.45)
+    s.paint(m & s.wheels((0.64, -0.64), 0.33), _TYRE)
+    s.lights(m, 0.6, 0.8)
+    s.paint(m & s.front & (zr < 0.45) & (np.abs(yr) < 0.55), s.albedo * 0.35)  # grille
+
+
+def _car_cabin(s: _Surface, m):
+    pillar = (np.abs(s.xr) > 0.86) | (np.abs(s.xr + 0.1) < 0.06)
+    s.paint(m & s.side & (s.zr < 0.82) & ~pillar, _GLASS)
+    s.paint(m & s.ends & (s.zr < 0.85) & (np.abs(s.yr) < 0.9), _GLASS)
+
+
+def _truck_cab(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & s.side & (zr > 0.6) & (zr < 0.88) & (s.xr > -0.5), _GLASS)
+    s.paint(m & s.front & (zr > 0.55) & (zr < 0.88) & (np.abs(s.yr) < 0.9), _GLASS)
+    s.paint(m & s.wheels((0.1,), 0.48), _TYRE)
+    s.lights(m, 0.3, 0.4)
+    s.paint(m & (zr < 0.12), s.albedo * 0.4)
+
+
+def _truck_cargo(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & s.side & (zr > 0.12) & (zr < 0.16), np.array([0.8, 0.2, 0.1], np.float32), 0.8)
+    s.paint(m & s.wheels((-0.5, -0.8), 0.48), _TYRE)
+    s.paint(m & s.back & (zr > 0.2) & (np.abs(s.yr) < 0.02), _DARK)  # door seam
+    s.lights(m, 0.12, 0.2)
+
+
+def _bus(s: _Surface, m):
+    zr, xr, yr, side = s.zr, s.xr, s.yr, s.side
+    pillar = np.abs(((s.along + 0.6) % 1.4) - 0.7) < 0.08
+    s.paint(m & side & (zr > 0.42) & (zr < 0.85) & (np.abs(xr) < 0.93) & ~pillar, _GLASS)
+    s.paint(m & side & (zr > 0.3) & (zr < 0.36), s.colour2)
+    s.paint(m & side & (s.faces == 3) & (xr > 0.75) & (zr < 0.85), _GLASS * 1.4)  # door (kerb side)
+    s.paint(m & s.front & (zr > 0.3) & (zr < 0.9) & (np.abs(yr) < 0.9), _GLASS)
+    s.paint(m & s.back & (zr > 0.55) & (zr < 0.85) & (np.abs(yr) < 0.8), _GLASS)
+    s.paint(m & (zr < 0.1), s.albedo * 0.4)
+    s.paint(m & s.wheels((0.62, -0.55), 0.5), _TYRE)
+    s.lights(m, 0.14, 0.22)
+
+
+def _trailer(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & s.side & (zr > 0.16) & (zr < 0.2), np.array([0.85, 0.2, 0.1], np.float32), 0.8)
+    s.paint(m & s.wheels((-0.62, -0.8), 0.45), _TYRE)
+    s.paint(m & (zr < 0.12), _DARK)
+    s.paint(m & s.back & (zr > 0.2) & (np.abs(s.yr) < 0.02), _DARK)
+    s.lights(m, 0.15, 0.22)
+
+
+def _cv_body(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & s.wheels((0.6, -0.6), 0.62), _TYRE)
+    s.paint(m & (zr < 0.15), _DARK)
+    s.paint(m & s.side & (zr > 0.8) & (zr < 0.9), np.array([0.1, 0.1, 0.1], np.float32))
+    s.lights(m, 0.6, 0.75)
+
+
+def _cv_cab(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & (s.side | s.ends) & (zr > 0.3) & (zr < 0.85) & (np.abs(s.xr) < 0.85) & (np.abs(s.yr) < 0.85),
+            _GLASS)
+
+
+def _cv_boom(s: _Surface, m):
+    stripe = ((s.along + s.local[:, 2]) % 0.8) < 0.4
+    s.paint(m & stripe, _DARK)
+
+
+# ------------------------------------------------------------ road furniture, cycles, people
+def _barrier(s: _Surface, m):
+    zr, variants = s.zr, s.variants
+    striped = variants == 0
+    stripe = ((s.local[:, 1] + s.local[:, 2] * 1.0) % 1.0) < 0.5
+    s.paint(m & striped & stripe & ~s.top, np.array([0.92, 0.92, 0.9], np.float32), 0.9)
+    s.paint(m & striped & (zr < 0.1), _DARK)
+    s.paint(m & ~striped & (zr > 0.85), s.albedo * 0.85)
+    s.paint(m & (variants == 2) & s.side & (zr > 0.6) & (zr < 0.75), np.array([0.9, 0.9, 0.9], np.float32), 1.0)
+
+
+def _cycle_frame(s: _Surface, m):
+    zr, yr = s.zr, s.yr
+    wheel = _wheels(s.xm, s.zm, s.sizes[:, 0], (0.62, -0.62), np.minimum(0.34, s.sizes[:, 2] * 0.45))
+    s.paint(m & ~wheel & (zr < 0.6), s.albedo * 0.5)
+    s.paint(m & wheel, _TYRE)
+    s.paint(m & s.back & (zr > 0.5) & (zr < 0.7) & (np.abs(yr) < 0.5), _TAILLIGHT, 0.9)
+    s.paint(m & s.front & (zr > 0.6) & (zr < 0.8) & (np.abs(yr) < 0.5), _HEADLIGHT, 0.9)
+
+
+def _handlebar(s: _Surface, m):
+    s.paint(m, _DARK * 2)
+
+
+def _rider(s: _Surface, m):
+    s.paint(m, s.colour2)
+
+
+def _head(s: _Surface, m):
+    s.paint(m, _SKIN)
+    s.paint(m & (s.top | s.back | (s.side & (s.xr < 0.2)) | (s.zr > 0.7)), _HAIR)
+    s.paint(m & (s.variants % 4 == 1), np.array([0.85, 0.85, 0.82], np.float32))  # helmet
+
+
+def _ped_legs(s: _Surface, m):
+    zr, side = s.zr, s.side
+    s.paint(m, s.colour2)
+    s.paint(m & (zr < 0.08), _DARK)  # shoes
+    s.paint(m & (side | s.ends) & (np.abs(np.where(side, s.xr, s.yr)) < 0.12) & (zr > 0.1), s.colour2 * 0.6)  # gap
+
+
+def _ped_torso(s: _Surface, m):
+    zr, variants = s.zr, s.variants
+    s.paint(m & (zr < 0.1) & ((variants % 3) == 0), s.colour2 * 0.5)  # belt
+    s.paint(m & s.side & (zr < 0.8), s.albedo * 0.85)  # arms in shadow-ish tone
+    s.paint(m & s.back & ((variants % 5) == 2) & (zr > 0.2) & (np.abs(s.yr) < 0.6),
+            np.array([0.1, 0.1, 0.12], np.float32))  # backpack
+
+
+def _cone_base(s: _Surface, m):
+    s.paint(m, _DARK)
+
+
+def _cone_body(s: _Surface, m):
+    zr = s.zr
+    s.paint(m & (((zr > 0.5) & (zr < 0.7)) | ((zr > 0.22) & (zr < 0.35))), np.array([0.95, 0.95, 0.95], np.float32),
+            1.0)
+
+
+# ------------------------------------------------------------------ scenery
+def _building(s: _Surface, m):
+    """Windows on a grid of floors (3.2 m) and bays (2.8 m, phase per instance) on the walls; shops, a cornice."""
+    zm, along, seeds, variants = s.zm, s.along, s.seeds, s.variants
+    walls = ~s.top & (s.faces != 5)
+    phase = (seeds % 97).astype(np.float32) * 0.03
+    fz = zm % 3.2
+    fa = (along + phase) % 2.8
+    ground_floor = zm < 3.2
+    window = walls & ~ground_floor & (fz > 0.9) & (fz < 2.4) & (fa > 0.6) & (fa < 2.2)
+    cell_a, cell_z = np.floor((along + phase) / 2.8), np.floor(zm / 3.2)
+    lit = hash01(cell_a, cell_z, seeds) > 0.85
+    glass = _GLASS + (hash01(cell_a, cell_z, seeds + 7) * 0.15)[:, None]
+    s.paint(m & window & ~lit, glass)
+    s.paint(m & window & lit, np.array([0.55, 0.5, 0.35], np.float32))
+    shop = walls & ground_floor & (zm > 0.4) & (zm < 2.6) & (((along + phase) % 6.0) > 1.0)
+    s.paint(m & shop & (variants % 2 == 0), glass * 1.3)
+    s.paint(m & walls & (zm < 0.4), s.albedo * 0.6)
+    s.paint(m & walls & (np.abs(zm - 3.2) < 0.15) & (variants % 3 == 0), s.albedo * 0.7)  # cornice
+    s.paint(m & s.top, s.colour2)
+
+
+def _canopy(s: _Surface, m):
+    local = s.local
+    leaf = fbm(local[:, 0] * 2 + local[:, 2], local[:, 1] * 2 - local[:, 2], s.seeds, (1.5, 0.6, 0.25))
+    s.albedo[m] = s.colour[m] * (1 + 1.2 * leaf[m])[:, None]
+
+
+def _trunk(s: _Surface, m):
+    bark = fbm(s.along * 8, s.local[:, 2] * 2, s.seeds, (1.0, 0.3))
+    s.albedo[m] = s.colour[m] * (1 + 1.0 * bark[m])[:, None]
+
+
+#: The painter of each kind in :data:`KINDS`: ``painter(surface, mask)`` paints the masked points in place.
+_PAINTERS = {
+    "car_body": _car_body, "car_cabin": _car_cabin, "truck_cab": _truck_cab, "truck_cargo": _truck_cargo,
+    "bus": _bus, "trailer": _trailer, "cv_body": _cv_body, "cv_cab": _cv_cab, "cv_boom": _cv_boom,
+    "barrier": _barrier, "cycle_frame": _cycle_frame, "handlebar": _handlebar, "rider": _rider, "head": _head,
+    "ped_legs": _ped_legs, "ped_torso": _ped_torso, "cone_base": _cone_base, "cone_body": _cone_body,
+    "building": _building, "trunk": _trunk, "canopy": _canopy,
+}

@@ -246,10 +246,10 @@ class World:
         R = len(roads)
         grow = np.zeros(R) if grow is None else np.asarray(grow, np.float64)
         pad = np.zeros(P) if pad is None else np.asarray(pad, np.float64)
-        full = lambda: np.full(P, _FAR)  # noqa: E731
-        drivable_roads, walk, crossing, stop, divider = full(), full(), full(), full(), full()
-        white, yellow = full(), full()
-        road_s, road_u, nearest = xy[:, 0].copy(), xy[:, 1].copy(), full()
+        # Running minima of every field, all "far" to start with; road_s / road_u: the nearest road's coordinates.
+        f = {k: np.full(P, _FAR) for k in ("drivable_roads", "walk", "crossing", "stop", "divider", "white",
+                                           "yellow", "nearest", "cp_raw", "driveway", "bays")}
+        f["road_s"], f["road_u"] = xy[:, 0].copy(), xy[:, 1].copy()
         if R:
             origin = np.array([r.origin for r in roads])
             dirs = np.array([r.direction for r in roads])
@@ -259,116 +259,25 @@ class World:
             lo = np.array([r.outer_right for r in roads]) - _ZONE_MARGIN - 1.0
             hi = np.array([r.outer_left for r in roads]) + _ZONE_MARGIN + 1.0
             near = (U >= lo - pad[:, None]) & (U <= hi + pad[:, None])  # (P, R)
-        for a, ra in enumerate(roads):
-            ia = np.flatnonzero(near[:, a])
-            if len(ia) == 0:
-                continue
-            ua, sa = U[ia, a], S[ia, a]
-            strip = _band(ua, ra.edge_right, ra.edge_left)
-            wk = np.full(len(ia), _FAR)
-            if ra.sidewalk_left > 0:
-                wk = np.minimum(wk, _band(ua, ra.edge_left, ra.outer_left))
-            if ra.sidewalk_right > 0:
-                wk = np.minimum(wk, _band(ua, ra.outer_right, ra.edge_right))
-            drivable_roads[ia] = np.minimum(drivable_roads[ia], strip)
-            walk[ia] = np.minimum(walk[ia], wk)
-            zone = np.full(len(ia), _FAR)
-            for b, rb in enumerate(roads):
-                if rb.family == ra.family:
-                    continue
-                jb = np.flatnonzero(near[ia, b])
-                if len(jb) == 0:
-                    continue
-                ib = ia[jb]
-                ub = U[ib, b]
-                zone[jb] = np.minimum(zone[jb], _band(ub, rb.outer_right - _ZONE_MARGIN, rb.outer_left + _ZONE_MARGIN))
-                wb = np.full(len(jb), _FAR)
-                if rb.sidewalk_left > 0:
-                    wb = np.minimum(wb, _band(ub, rb.edge_left, rb.outer_left))
-                if rb.sidewalk_right > 0:
-                    wb = np.minimum(wb, _band(ub, rb.outer_right, rb.edge_right))
-                cross = np.maximum(strip[jb], wb)
-                crossing[ib] = np.minimum(crossing[ib], cross)
-                k = float(ra.direction @ rb.normal)
-                if abs(k) < 1e-6:
-                    continue
-                uj = ua[jb]
-                lanes_pos = _band(uj, 0.0, ra.lanes_half)
-                lanes_neg = _band(uj, -ra.lanes_half, 0.0)
-                # Travelling +s changes u_b by k per metre. Beyond the left (+u_b) sidewalk of b a vehicle
-                # approaches b if u_b decreases: the +s lanes (u_a < 0) when k < 0, the -s lanes when k > 0.
-                g = grow[b]
-                pos = _band(ub, rb.outer_left + _STOP_GAP - g, rb.outer_left + _STOP_GAP + _STOP_WIDTH + g)
-                neg = _band(ub, rb.outer_right - _STOP_GAP - _STOP_WIDTH - g, rb.outer_right - _STOP_GAP + g)
-                st = np.minimum(np.maximum(pos, lanes_pos if k > 0 else lanes_neg),
-                                np.maximum(neg, lanes_neg if k > 0 else lanes_pos))
-                stop[ib] = np.minimum(stop[ib], st)
-                if paint:
-                    q = np.mod(uj, _ZEBRA_PERIOD)
-                    stripe = np.minimum(q, _ZEBRA_PERIOD - q) - _ZEBRA_HALF
-                    zeb = np.maximum(cross + 0.25, stripe)
-                    white[ib] = np.minimum(white[ib], np.minimum(zeb, st))
-            ks = np.arange(-(ra.lanes - 1), ra.lanes) * ra.lane_width
-            lines = np.min(np.abs(ua[:, None] - ks[None, :]), axis=1) - _LINE_HALF - grow[a]
-            lines = np.maximum(lines, strip)
-            divider[ia] = np.minimum(divider[ia], np.maximum(lines, -zone))
-            if not paint:
-                continue
-            yl = np.abs(np.abs(ua) - _CENTRE_GAP) - 0.06
-            yellow[ia] = np.minimum(yellow[ia], np.maximum(yl, -zone))
-            w = np.full(len(ia), _FAR)
-            if ra.lanes > 1:
-                ks = np.concatenate([np.arange(1, ra.lanes), -np.arange(1, ra.lanes)]) * ra.lane_width
-                ln = np.min(np.abs(ua[:, None] - ks[None, :]), axis=1) - _LINE_HALF
-                q = np.mod(sa, _DASH_PERIOD)
-                dash = np.minimum(q, _DASH_PERIOD - q) - _DASH_ON / 2
-                w = np.minimum(w, np.maximum(ln, dash))
-            if ra.shoulder_right > 0:
-                w = np.minimum(w, np.abs(ua + ra.lanes_half) - _LINE_HALF)
-            if ra.shoulder_left > 0:
-                w = np.minimum(w, np.abs(ua - ra.lanes_half) - _LINE_HALF)
-            white[ia] = np.minimum(white[ia], np.maximum(w, -zone))
-            # Sidewalk tiles follow the nearest road.
-            val = np.minimum(wk, strip)
-            better = val < nearest[ia]
-            ib = ia[better]
-            nearest[ib], road_s[ib], road_u[ib] = val[better], sa[better], ua[better]
-        cp_raw, driveway, bays = full(), full(), full()
+            for a in range(R):
+                _road_fields(f, roads, a, S, U, near, grow, paint)
         for lot in self.carparks:
-            a_, b_ = lot.coords(xy)
-            reach = max(lot.length, lot.depth) / 2 + 1.0
-            il = np.flatnonzero((np.abs(a_) < reach + pad) & (np.abs(b_) < reach + pad))
-            if len(il):
-                a_, b_ = a_[il], b_[il]
-                cp_raw[il] = np.minimum(cp_raw[il], np.maximum(np.abs(a_) - lot.length / 2, np.abs(b_) - lot.depth / 2))
-                if paint:
-                    q = np.mod(a_ + lot.length / 2, _BAY_WIDTH)
-                    line = np.minimum(q, _BAY_WIDTH - q) - 0.06
-                    rows = _band(b_, lot.depth / 2 - _BAY_DEPTH, lot.depth / 2)
-                    if lot.rows == 2:
-                        rows = np.minimum(rows, _band(b_, -lot.depth / 2, -lot.depth / 2 + _BAY_DEPTH))
-                    inner = np.abs(a_) - (lot.length / 2 - 0.15)
-                    bays[il] = np.minimum(bays[il], np.maximum(np.maximum(line, rows), inner))
-            if lot.driveway is not None:
-                cx, cy, ln, wd, yw = lot.driveway
-                c, s_ = math.cos(yw), math.sin(yw)
-                rx, ry = xy[:, 0] - cx, xy[:, 1] - cy
-                da, db = rx * c + ry * s_, -rx * s_ + ry * c
-                driveway = np.minimum(driveway, np.maximum(np.abs(da) - ln / 2, np.abs(db) - wd / 2))
-        drivable = np.minimum(drivable_roads, driveway)
+            _carpark_fields(f, lot, xy, pad, paint)
+        drivable_roads, cp_raw = f["drivable_roads"], f["cp_raw"]
+        drivable = np.minimum(drivable_roads, f["driveway"])
         out = {
             "drivable_area": drivable,
-            "ped_crossing": crossing,
+            "ped_crossing": f["crossing"],
             # Sidewalks run on across driveways (both layers), not across roads.
-            "walkway": np.maximum(np.maximum(walk, -drivable_roads), -cp_raw),
-            "stop_line": stop,
+            "walkway": np.maximum(np.maximum(f["walk"], -drivable_roads), -cp_raw),
+            "stop_line": f["stop"],
             "carpark_area": np.maximum(cp_raw, -drivable),
-            "divider": divider,
+            "divider": f["divider"],
         }
         if paint:
-            out["paint_white"] = np.minimum(white, np.maximum(bays, -drivable))
-            out["paint_yellow"] = yellow
-            out["road_s"], out["road_u"] = road_s, road_u
+            out["paint_white"] = np.minimum(f["white"], np.maximum(f["bays"], -drivable))
+            out["paint_yellow"] = f["yellow"]
+            out["road_s"], out["road_u"] = f["road_s"], f["road_u"]
         return out
 
     def layer_masks(self, xy: np.ndarray, cell: float = 0.0, grid_angle: float = 0.0) -> np.ndarray:
@@ -498,6 +407,130 @@ class World:
             cloud = np.clip((n - (1 - lt.cloud_cover)) * 3.0, 0, 1) * np.clip(d[:, 2] * 6, 0, 1)
             col = col + (np.float32(0.92) - col) * cloud[:, None].astype(np.float32)
         return col.astype(np.float32)
+
+
+
+def _road_fields(f: dict, roads, a: int, S, U, near, grow, paint: bool):
+    """Fold road ``a`` into the running fields ``f`` of :meth:`World._fields` (at the points near it).
+
+    ``S``, ``U``: (P, R) road coordinates of every point; ``near``: (P, R) whether a point is close enough
+    to a road for its fields to matter.
+    """
+    ra = roads[a]
+    ia = np.flatnonzero(near[:, a])
+    if len(ia) == 0:
+        return
+    ua, sa = U[ia, a], S[ia, a]
+    strip = _band(ua, ra.edge_right, ra.edge_left)
+    wk = np.full(len(ia), _FAR)
+    if ra.sidewalk_left > 0:
+        wk = np.minimum(wk, _band(ua, ra.edge_left, ra.outer_left))
+    if ra.sidewalk_right > 0:
+        wk = np.minimum(wk, _band(ua, ra.outer_right, ra.edge_right))
+    f["drivable_roads"][ia] = np.minimum(f["drivable_roads"][ia], strip)
+    f["walk"][ia] = np.minimum(f["walk"][ia], wk)
+    zone = _crossing_fields(f, roads, a, ia, ua, strip, U, near, grow, paint)
+    ks = np.arange(-(ra.lanes - 1), ra.lanes) * ra.lane_width
+    lines = np.min(np.abs(ua[:, None] - ks[None, :]), axis=1) - _LINE_HALF - grow[a]
+    lines = np.maximum(lines, strip)
+    f["divider"][ia] = np.minimum(f["divider"][ia], np.maximum(lines, -zone))
+    if paint:
+        _marking_fields(f, ra, ia, ua, sa, strip, wk, zone)
+
+
+def _crossing_fields(f: dict, roads, a: int, ia, ua, strip, U, near, grow, paint: bool) -> np.ndarray:
+    """Where road ``a`` (points ``ia``, at ``u = ua``) crosses the roads of the other family: pedestrian
+    crossings, stop lines (and, with ``paint``, zebra stripes), folded into ``f``.
+
+    Returns the (len(ia),) signed distance to the crossing zones (where lane lines end).
+    """
+    ra = roads[a]
+    zone = np.full(len(ia), _FAR)
+    for b, rb in enumerate(roads):
+        if rb.family == ra.family:
+            continue
+        jb = np.flatnonzero(near[ia, b])
+        if len(jb) == 0:
+            continue
+        ib = ia[jb]
+        ub = U[ib, b]
+        zone[jb] = np.minimum(zone[jb], _band(ub, rb.outer_right - _ZONE_MARGIN, rb.outer_left + _ZONE_MARGIN))
+        wb = np.full(len(jb), _FAR)
+        if rb.sidewalk_left > 0:
+            wb = np.minimum(wb, _band(ub, rb.edge_left, rb.outer_left))
+        if rb.sidewalk_right > 0:
+            wb = np.minimum(wb, _band(ub, rb.outer_right, rb.edge_right))
+        cross = np.maximum(strip[jb], wb)
+        f["crossing"][ib] = np.minimum(f["crossing"][ib], cross)
+        k = float(ra.direction @ rb.normal)
+        if abs(k) < 1e-6:
+            continue
+        uj = ua[jb]
+        lanes_pos = _band(uj, 0.0, ra.lanes_half)
+        lanes_neg = _band(uj, -ra.lanes_half, 0.0)
+        # Travelling +s changes u_b by k per metre. Beyond the left (+u_b) sidewalk of b a vehicle
+        # approaches b if u_b decreases: the +s lanes (u_a < 0) when k < 0, the -s lanes when k > 0.
+        g = grow[b]
+        pos = _band(ub, rb.outer_left + _STOP_GAP - g, rb.outer_left + _STOP_GAP + _STOP_WIDTH + g)
+        neg = _band(ub, rb.outer_right - _STOP_GAP - _STOP_WIDTH - g, rb.outer_right - _STOP_GAP + g)
+        st = np.minimum(np.maximum(pos, lanes_pos if k > 0 else lanes_neg),
+                        np.maximum(neg, lanes_neg if k > 0 else lanes_pos))
+        f["stop"][ib] = np.minimum(f["stop"][ib], st)
+        if paint:
+            q = np.mod(uj, _ZEBRA_PERIOD)
+            stripe = np.minimum(q, _ZEBRA_PERIOD - q) - _ZEBRA_HALF
+            zeb = np.maximum(cross + 0.25, stripe)
+            f["white"][ib] = np.minimum(f["white"][ib], np.minimum(zeb, st))
+    return zone
+
+
+def _marking_fields(f: dict, ra: Road, ia, ua, sa, strip, wk, zone):
+    """The painted lines of road ``ra`` (yellow centre line, dashed lane lines, edge lines), ending at the
+    crossing zones, and the sidewalk-tile coordinates of the points for which ``ra`` is the nearest road."""
+    yl = np.abs(np.abs(ua) - _CENTRE_GAP) - 0.06
+    f["yellow"][ia] = np.minimum(f["yellow"][ia], np.maximum(yl, -zone))
+    w = np.full(len(ia), _FAR)
+    if ra.lanes > 1:
+        ks = np.concatenate([np.arange(1, ra.lanes), -np.arange(1, ra.lanes)]) * ra.lane_width
+        ln = np.min(np.abs(ua[:, None] - ks[None, :]), axis=1) - _LINE_HALF
+        q = np.mod(sa, _DASH_PERIOD)
+        dash = np.minimum(q, _DASH_PERIOD - q) - _DASH_ON / 2
+        w = np.minimum(w, np.maximum(ln, dash))
+    if ra.shoulder_right > 0:
+        w = np.minimum(w, np.abs(ua + ra.lanes_half) - _LINE_HALF)
+    if ra.shoulder_left > 0:
+        w = np.minimum(w, np.abs(ua - ra.lanes_half) - _LINE_HALF)
+    f["white"][ia] = np.minimum(f["white"][ia], np.maximum(w, -zone))
+    # Sidewalk tiles follow the nearest road.
+    val = np.minimum(wk, strip)
+    better = val < f["nearest"][ia]
+    ib = ia[better]
+    f["nearest"][ib], f["road_s"][ib], f["road_u"][ib] = val[better], sa[better], ua[better]
+
+
+def _carpark_fields(f: dict, lot: CarPark, xy, pad, paint: bool):
+    """Fold a car park (its area, bay lines with ``paint``, its driveway) into the running fields ``f``."""
+    a_, b_ = lot.coords(xy)
+    reach = max(lot.length, lot.depth) / 2 + 1.0
+    il = np.flatnonzero((np.abs(a_) < reach + pad) & (np.abs(b_) < reach + pad))
+    if len(il):
+        a_, b_ = a_[il], b_[il]
+        cp_raw, bays = f["cp_raw"], f["bays"]
+        cp_raw[il] = np.minimum(cp_raw[il], np.maximum(np.abs(a_) - lot.length / 2, np.abs(b_) - lot.depth / 2))
+        if paint:
+            q = np.mod(a_ + lot.length / 2, _BAY_WIDTH)
+            line = np.minimum(q, _BAY_WIDTH - q) - 0.06
+            rows = _band(b_, lot.depth / 2 - _BAY_DEPTH, lot.depth / 2)
+            if lot.rows == 2:
+                rows = np.minimum(rows, _band(b_, -lot.depth / 2, -lot.depth / 2 + _BAY_DEPTH))
+            inner = np.abs(a_) - (lot.length / 2 - 0.15)
+            bays[il] = np.minimum(bays[il], np.maximum(np.maximum(line, rows), inner))
+    if lot.driveway is not None:
+        cx, cy, ln, wd, yw = lot.driveway
+        c, s_ = math.cos(yw), math.sin(yw)
+        rx, ry = xy[:, 0] - cx, xy[:, 1] - cy
+        da, db = rx * c + ry * s_, -rx * s_ + ry * c
+        f["driveway"] = np.minimum(f["driveway"], np.maximum(np.abs(da) - ln / 2, np.abs(db) - wd / 2))
 
 
 @dataclass(frozen=True)
