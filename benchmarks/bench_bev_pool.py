@@ -100,7 +100,8 @@ def main() -> None:
     grad_out = torch.randn(num_cells, C)
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.2f}")
-    print(f"bev pooling: {P:,} points x {C} channels (float32) -> {GRID[0]} x {GRID[1]} cells, best of {REPS} ({SLOW_REPS} for the "
+    print(f"bev pooling: {P:,} points x {C} channels (float32) -> {GRID[0]} x {GRID[1]} cells, best of {REPS} "
+          f"({SLOW_REPS} for the "
           f"cumsum trick), interleaved\n")
 
     methods = {

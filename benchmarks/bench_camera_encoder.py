@@ -34,7 +34,10 @@ import torch
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
 IMAGE, FEATURE = (256, 704), (32, 88)
-GRID = dict(xbound=[-54.0, 54.0, 0.3], ybound=[-54.0, 54.0, 0.3], zbound=[-10.0, 10.0, 20.0], dbound=[1.0, 60.0, 0.5])
+# BEVFusion's nuScenes geometry: 0.075 m voxels; LSS splats on 8 / 2 voxels = 0.3 m cells (xbound = ybound =
+# [-54, 54, 0.3]) and downsamples them by 2 to the lidar branch's 180 x 180 grid.
+GEOMETRY = dict(point_cloud_range=[-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], voxel_size=[0.075, 0.075, 0.2])
+GRID = dict(geometry=GEOMETRY, bev_stride=8, zbound=[-10.0, 10.0, 20.0], dbound=[1.0, 60.0, 0.5])
 MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)  # ImageNet RGB, as BEVFusion
 STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 TIMED_STEPS = 2  # the best of two is reported (the machine is shared)

@@ -52,18 +52,17 @@ def _machine() -> str:
 
 def paper(steps: int) -> None:
     from nsmae import register_all_modules
+    from nsmae.apis import build_model
     from nsmae.config import Config
-    from nsmae.registry import MODELS
+    from nsmae.structures import Geometry
 
     register_all_modules()
     cfg = Config.fromfile(str(REPO / "configs" / "_base_" / "models" / "bevfusion_paper.py"))
     batch = load_keyframe(cfg)
-    head = cfg.model.heads.map
-    ny = int(round((head.output_range[3] - head.output_range[1]) / head.resolution))
-    nx = int(round((head.output_range[2] - head.output_range[0]) / head.resolution))
+    ny, nx = Geometry.build(cfg.geometry).map_shape  # the map head's grid: [-50, 50] m at 0.5 m
     batch["gt_masks_bev"] = torch.zeros(1, 6, ny, nx)  # no map expansion in the shared data: timing only
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model).train()
+    model = build_model(cfg).train()
     n_params = {k: sum(p.numel() for p in getattr(model, k).parameters()) / 1e6 for k in ("embedding", "decoder",
                                                                                           "heads")}
     rss_built = _rss_gb()
@@ -84,7 +83,8 @@ def paper(steps: int) -> None:
             bwd.append(t2 - t1)
         det = {k: round(float(v.detach()), 3) for k, v in losses.items() if not k.startswith("loss_seg")}
     assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
-    print(f"  forward (loss) {min(fwd):.1f} s, backward {min(bwd):.1f} s, step {min(f + b for f, b in zip(fwd, bwd)):.1f}"
+    step = min(f + b for f, b in zip(fwd, bwd))
+    print(f"  forward (loss) {min(fwd):.1f} s, backward {min(bwd):.1f} s, step {step:.1f}"
           f" s (min of {steps}); RSS after build {rss_built:.1f} GB, peak {_peak_rss_gb():.1f} GB")
     print(f"  detection loss terms (real GT): {det}; map head: all-zero target (no map expansion), timing only")
 

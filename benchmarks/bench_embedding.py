@@ -1,15 +1,16 @@
 """The paper-size BEVFusion embedding network, composed by config, forward + backward on the real nuScenes keyframe.
 
 The network is ``configs/_base_/models/bevfusion_paper.py``'s ``model.embedding`` built with
-``MODELS.build``: Swin-T on six 256 x 704 cameras -> GeneralizedLSSFPN -> LSSTransform (118 depth bins,
-80 channels, 0.3 m cells downsampled to 180 x 180), mean VFE (x, y, z, intensity, time lag) ->
-SparseEncoder (41 x 1440 x 1440 voxels of 0.075 x 0.075 x 0.2 m, basic blocks, 256 x 180 x 180),
-ConvFuser ([80, 256] -> 256).
+``MODELS.build`` and the config's geometry as build context (as a detector builds it): Swin-T on six
+256 x 704 cameras -> GeneralizedLSSFPN -> LSSTransform (118 depth bins, 80 channels, 0.3 m cells downsampled
+to 180 x 180), mean VFE (x, y, z, intensity, time lag) -> SparseEncoder (41 x 1440 x 1440 voxels of
+0.075 x 0.075 x 0.2 m, basic blocks, 256 x 180 x 180), ConvFuser ([80, 256] -> 256).
 
 The input is the nuScenes keyframe in ``../shared/data/mmdet3d_demo_nuscenes_sample`` through OUR test-time
 pipeline (LoadMultiViewImages, LoadPoints, ImageAug3D, PointsRangeFilter, Voxelize, NormalizeImages,
 multimodal_collate), its info converted from the mmdetection3d info JSON by
-``nsmae.datasets.converters.nuscenes.convert_mmdet3d_info_json``. As a cross-check, the calibration and image augmentation matrix
+``nsmae.datasets.converters.nuscenes.convert_mmdet3d_info_json``. As a cross-check, the calibration and image
+augmentation matrix
 the pipeline produced are compared with ``bench_camera_encoder.py``'s independent loader of the same keyframe.
 
 A step is ``out = embedding(batch); out['bev'].float().square().mean().backward()`` in train mode.
@@ -63,24 +64,22 @@ def _demo_infos() -> dict:
 
 def load_keyframe(cfg) -> dict:
     """The keyframe through the test-time pipeline at the config's geometry, collated as a batch of one."""
-    from nsmae.datasets import MultiModalDataset, write_infos
-    from nsmae.pipelines import multimodal_collate
+    from nsmae.datasets import MultiModalDataset, multimodal_collate, write_infos
 
-    pcr, voxel = cfg.point_cloud_range, cfg.voxel_size
-    pipeline = [
+    pipeline = [  # the range filter and the voxels get the config's geometry from the dataset
         dict(type="LoadMultiViewImages"),
         dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=True),  # x, y, z, intensity, lag
         # BEVFusion's test-time resize: 1600 x 900 * 0.48 = 768 x 432, centred crop in x, bottom crop in y
         dict(type="ImageAug3D", final_dim=cfg.image_size, resize_lim=[0.48, 0.48], bot_pct_lim=[0.0, 0.0],
              is_train=False),
-        dict(type="PointsRangeFilter", point_cloud_range=pcr),
-        dict(type="Voxelize", point_cloud_range=pcr, voxel_size=voxel, max_num_points=10, max_voxels=120000),
+        dict(type="PointsRangeFilter"),
+        dict(type="Voxelize", max_num_points=10, max_voxels=120000),
         dict(type="NormalizeImages"),
     ]
     with tempfile.TemporaryDirectory() as tmp:
         info = Path(tmp) / "infos_val.json"
         write_infos(info, _demo_infos())
-        item = MultiModalDataset(DATA, info, pipeline=pipeline, test_mode=True)[0]
+        item = MultiModalDataset(DATA, info, pipeline=pipeline, test_mode=True, geometry=cfg.geometry)[0]
     return multimodal_collate([item])
 
 
@@ -165,6 +164,7 @@ def main() -> None:
         raise SystemExit(f"the nuScenes keyframe is not there: {DATA}")
 
     import nsmae.models  # noqa: F401  (registers every part)
+    from nsmae.apis import config_context
     from nsmae.config import Config
     from nsmae.registry import MODELS
 
@@ -177,7 +177,7 @@ def main() -> None:
     batch = load_keyframe(cfg)
     t_load = time.perf_counter() - t0
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model.embedding).train()
+    model = MODELS.build(cfg.model.embedding, path="model.embedding", context=config_context(cfg)).train()
     params = {name: sum(p.numel() for p in getattr(model, name).parameters()) for name in PARTS}
     print(f"config: {CONFIG.relative_to(REPO)}, {sum(params.values()) / 1e6:.2f} M parameters "
           f"({', '.join(f'{k} {v / 1e6:.2f} M' for k, v in params.items())}); BEV grids: camera "
@@ -204,7 +204,8 @@ def main() -> None:
             loss.backward()
             bwd = {}
         t_bwd = time.perf_counter() - t0
-        grads = {name: any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in getattr(model, name).parameters())
+        grads = {name: any(p.grad is not None and bool(p.grad.abs().sum() > 0)
+                           for p in getattr(model, name).parameters())
                  for name in PARTS if params[name]}
         return dict(forward=dict(timer.forward), backward=bwd, total_forward=t_fwd, total_backward=t_bwd,
                     shapes={k: tuple(v.shape) for k, v in out.items()}, grads=grads)

@@ -96,8 +96,9 @@ def measure(config: str, steps: int) -> dict:
     import torch
 
     from nsmae import register_all_modules
+    from nsmae.apis import build_dataset, build_model
     from nsmae.config import Config
-    from nsmae.registry import DATASETS, FUNCTIONS, MODELS
+    from nsmae.registry import FUNCTIONS
 
     register_all_modules()
     cfg = Config.fromfile(config)
@@ -108,11 +109,11 @@ def measure(config: str, steps: int) -> dict:
         torch.manual_seed(0)
         np.random.seed(0)
         t0 = time.perf_counter()
-        model = MODELS.build(cfg.model).train()
+        model = build_model(cfg).train()  # with the config's geometry and classes, as the runner builds it
         build_s = time.perf_counter() - t0
         rss_build = _peak_rss_gb()
         t0 = time.perf_counter()
-        ds = DATASETS.build(copy.deepcopy(cfg.train_dataloader.dataset))
+        ds = build_dataset(cfg, "train")
         batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([ds[0]])
         data_s = time.perf_counter() - t0
     times = []

@@ -53,11 +53,15 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 TINY_CONFIG = REPO / "configs" / "nsmae" / "nsmae_bevfusion-tiny_pretrain_synthetic.py"
 
-# The paper's geometry (SPEC.md section 4, BEVFusion's nuScenes config).
+# The paper's geometry (docs/method.md, "Hyper-parameters", BEVFusion's nuScenes config).
 PAPER_IMAGE = [256, 704]
 PAPER_RANGE = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
 PAPER_VOXEL = [0.075, 0.075, 0.2]
 PAPER_DBOUND = [1.0, 60.0, 0.5]
+# Stated once and handed down (docs/conventions.md, "Grids"): the dataset gives it to its steps (range filter,
+# BEV depth target, voxels), the pre-trainer to its parts (LSS at 8 / 2 voxels = 0.3 m cells, the sparse
+# encoder's 41 x 1440 x 1440 grid, the BEV head's rays down from z_max).
+PAPER_GEOMETRY = dict(point_cloud_range=PAPER_RANGE, voxel_size=PAPER_VOXEL)
 IMG_NORM = dict(mean=[123.675, 116.28, 103.53], std=[58.395, 57.12, 57.375])
 
 
@@ -73,26 +77,26 @@ def _synthetic(root: Path, image_size, scenes: int, frames: int) -> Path:
     return root
 
 
-def _batch(dataset_cfg: dict, count: int) -> dict:
-    from nsmae.pipelines import multimodal_collate
+def _batch(dataset_cfg: dict, count: int, context: dict | None = None) -> dict:
+    from nsmae.datasets import multimodal_collate
     from nsmae.registry import DATASETS
 
-    dataset = DATASETS.build(dataset_cfg)
+    dataset = DATASETS.build(dataset_cfg, context=context)
     torch.manual_seed(0)
     return multimodal_collate([dataset[i % len(dataset)] for i in range(count)])
 
 
 def tiny_setting(tmp: Path):
+    from nsmae.apis import build_model, config_context
     from nsmae.config import Config
-    from nsmae.registry import MODELS
 
     cfg = Config.fromfile(TINY_CONFIG)
     root = _synthetic(tmp / "tiny", (128, 352), scenes=1, frames=2)
     ds = dict(cfg.train_dataloader["dataset"])
     ds["data_root"] = str(root)
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model)
-    return model, _batch(ds, int(cfg.train_dataloader["batch_size"]))
+    model = build_model(cfg)  # with the config's geometry and classes, as the runner builds it
+    return model, _batch(ds, int(cfg.train_dataloader["batch_size"]), config_context(cfg))
 
 
 def paper_setting(tmp: Path, with_lidar: bool):
@@ -100,21 +104,20 @@ def paper_setting(tmp: Path, with_lidar: bool):
 
     root = _synthetic(tmp / "paper", PAPER_IMAGE, scenes=1, frames=1)
     feature = [PAPER_IMAGE[0] // 8, PAPER_IMAGE[1] // 8]
-    grid = dict(xbound=[PAPER_RANGE[0], PAPER_RANGE[3], 0.3], ybound=[PAPER_RANGE[1], PAPER_RANGE[4], 0.3],
-                zbound=[-10.0, 10.0, 20.0], dbound=PAPER_DBOUND)
+    grid = dict(zbound=[-10.0, 10.0, 20.0], dbound=PAPER_DBOUND)  # xbound = ybound = [-54, 54, 0.3]: the geometry's
     embedding = dict(
         type="EmbeddingNetwork",
         img_backbone=dict(type="SwinTransformer"),  # Swin-T, out_indices (1, 2, 3)
         img_neck=dict(type="GeneralizedLSSFPN", in_channels=[192, 384, 768], out_channels=256, num_outs=3),
         view_transform=dict(type="LSSTransform", in_channels=256, out_channels=80, image_size=PAPER_IMAGE,
-                            feature_size=feature, downsample=2, **grid),  # 360 x 360 -> 180 x 180
+                            feature_size=feature, bev_stride=8, downsample=2, **grid),  # 360 x 360 -> 180 x 180
     )
     bev_channels = 80
     if with_lidar:
         embedding.update(
             pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=4),
             pts_middle_encoder=dict(
-                type="SparseEncoder", in_channels=4, sparse_shape=[41, 1440, 1440], output_channels=128,
+                type="SparseEncoder", in_channels=4, output_channels=128,  # the geometry's 41 x 1440 x 1440
                 encoder_channels=[[16, 16, 32], [32, 32, 64], [64, 64, 128], [128, 128]],
                 encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [0, 1, 1]], [0, 0]], block_type="basicblock"),
             fuser=dict(type="ConvFuser", in_channels=[80, 256], out_channels=256),
@@ -126,12 +129,13 @@ def paper_setting(tmp: Path, with_lidar: bool):
     cfg = dict(
         type="NSMAEPretrainer",
         detector=dict(type="BEVFusion", embedding=embedding),
+        geometry=PAPER_GEOMETRY,
         maskers=maskers,
         render_heads=dict(
             per=dict(type="PerspectiveRenderHead", in_channels=80, hidden_channels=80, num_layers=0,
                      dbound=PAPER_DBOUND, out_channels=3, kernel_size=1),
             bev=dict(type="BEVRenderHead", in_channels=bev_channels, hidden_channels=bev_channels, num_layers=0,
-                     kernel_size=3, point_cloud_range=PAPER_RANGE, num_height_bins=40),
+                     kernel_size=3),  # 40 height bins: one per voxel layer of the geometry
         ),
         losses=dict(
             color=dict(type="ReconstructionLoss", p=2, weight=1e4, modality="color", channel_dim=2),
@@ -144,15 +148,13 @@ def paper_setting(tmp: Path, with_lidar: bool):
         dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
         dict(type="ImageAug3D", final_dim=PAPER_IMAGE, resize_lim=[1.0, 1.0], bot_pct_lim=[0.0, 0.0],
              rot_lim=[0.0, 0.0], rand_flip=False, is_train=False),
-        dict(type="PointsRangeFilter", point_cloud_range=PAPER_RANGE),
-        dict(type="MakeDepthTargets", downsample=8, min_depth=1.0, max_depth=60.0, point_cloud_range=PAPER_RANGE,
-             voxel_size=PAPER_VOXEL, bev_downsample=8),
-        dict(type="Voxelize", point_cloud_range=PAPER_RANGE, voxel_size=PAPER_VOXEL, max_num_points=10,
-             max_voxels=120000),
+        dict(type="PointsRangeFilter"),
+        dict(type="MakeDepthTargets", downsample=8, min_depth=1.0, max_depth=60.0, bev_downsample=8),
+        dict(type="Voxelize", max_num_points=10, max_voxels=120000),
         dict(type="NormalizeImages", **IMG_NORM),
     ]
     ds = dict(type="MultiModalDataset", data_root=str(root), ann_file="infos_train.json", pipeline=pipeline,
-              test_mode=False)
+              test_mode=False, geometry=PAPER_GEOMETRY)
     torch.manual_seed(0)
     model = MODELS.build(cfg)
     return model, _batch(ds, 1)

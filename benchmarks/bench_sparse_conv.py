@@ -49,11 +49,13 @@ from torch import nn
 
 from nsmae.models.lidar import SparseEncoder
 from nsmae.ops.sparse import SparseConv3d, SparseTensor, SubMConv3d
+from nsmae.structures import Geometry
 
 RANGE_LO = (-54.0, -54.0, -5.0)  # x, y, z
 VOXEL = (0.075, 0.075, 0.2)
-GRID_XYZ = (1440, 1440, 40)
-SPARSE_SHAPE = (41, 1440, 1440)  # Z, Y, X: BEVFusion pads z to 41
+GEOMETRY = Geometry([*RANGE_LO, 54.0, 54.0, 3.0], VOXEL)  # BEVFusion's nuScenes grid
+GRID_XYZ = GEOMETRY.grid_size  # (1440, 1440, 40)
+SPARSE_SHAPE = GEOMETRY.sparse_shape  # (41, 1440, 1440) Z, Y, X: BEVFusion pads z to 41
 ENCODER = dict(
     encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
     encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (0, 1, 1)), (0, 0)),
@@ -202,7 +204,7 @@ def main():
           f"coarse grid {coarse_shape}: {len(coarse_sites)} voxels")
 
     # 1. the encoder
-    ours = SparseEncoder(5, SPARSE_SHAPE, **ENCODER)
+    ours = SparseEncoder(5, GEOMETRY, **ENCODER)
     t_ours = timed(fwd_bwd(ours, feats, sites, 1), args.repeats)
     with torch.no_grad():
         bev = ours(feats, sites, 1)

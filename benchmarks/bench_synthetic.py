@@ -28,7 +28,8 @@ import numpy as np  # noqa: E402
 from nsmae.datasets.synthetic import Solids, SyntheticConfig, build_scene, make_rig  # noqa: E402
 from nsmae.datasets.synthetic import sensors as S  # noqa: E402
 from nsmae.datasets.synthetic.geometry import pose_matrix  # noqa: E402
-from nsmae.datasets.synthetic.writer import _npz_bytes, render_frame  # noqa: E402
+from nsmae.datasets.synthetic.writer import render_frame  # noqa: E402
+from nsmae.fileio import npz_bytes  # noqa: E402
 
 
 def naive_cast(origin, dirs, solids: Solids, t_best):
@@ -87,7 +88,7 @@ def main():
     l2g = ego2g @ lidar.lidar2ego
     t_sweep, scan = best_of(lambda: S.scan_lidar(world, solids, l2g, lidar, rng=rng), args.repeats)
     t_map, masks = best_of(lambda: world.rasterize(l2g, (-50, -50, 50, 50), cfg.map_resolution), args.repeats)
-    t_enc, _ = best_of(lambda: _npz_bytes(masks=masks), args.repeats)
+    t_enc, _ = best_of(lambda: npz_bytes(masks=masks), args.repeats)
     n_sweeps = 1 + min(cfg.sweeps, cfg.ticks_per_keyframe - 1)
     with tempfile.TemporaryDirectory() as tmp:
         t_frame, _ = best_of(lambda: render_frame(cfg, scene, 1, tmp), args.repeats)

@@ -5,7 +5,8 @@ dataloader workers, ``model.loss``, backward, gradient clipping, the optimiser a
 with validation and checkpoints moved past the end. A hook records the wall time at the end of every
 iteration; after ``--warmup`` iterations, samples/s = batch size x timed iterations / their wall time (data
 loading included: it is part of what a user waits for). Each case runs in its own process so that its peak
-resident set size (``ru_maxrss``, the main process: dataloader workers not counted) is its own; on CUDA the peak allocated GPU memory is reported too.
+resident set size (``ru_maxrss``, the main process: dataloader workers not counted) is its own; on CUDA the peak
+allocated GPU memory is reported too.
 
 Cases (side by side in one run, same machine):
 

@@ -19,12 +19,12 @@ import sys
 
 import torch
 
+from nsmae.apis import config_context, load_pretrainer
 from nsmae.errors import ConfigError, NsmaeError
 from nsmae.evaluation.depth import DepthMetric
 from nsmae.fileio import atomic_open, atomic_write_json
 from nsmae.runner.data import build_dataloader
 from nsmae.runner.runner import to_device
-from nsmae.visualization.render import load_pretrainer
 
 
 @torch.no_grad()
@@ -35,7 +35,8 @@ def depth_vs_mask_ratio(config, checkpoint, ratios, cfg_options=None, seed=0, de
         raise ConfigError(f"{cfg.filename}: the model has no image masker (model.maskers.img) to vary")
     if "per" not in model.render_heads:
         raise ConfigError(f"{cfg.filename}: the model renders no perspective depth (model.render_heads.per)")
-    loader = build_dataloader(cfg.val_dataloader, train=False, seed=seed, path="val_dataloader")
+    loader = build_dataloader(cfg.val_dataloader, train=False, seed=seed, path="val_dataloader",
+                              context=config_context(cfg))
     masker, configured = model.maskers["img"], model.maskers["img"].ratio
     rows = []
     model.mask_in_eval = True

@@ -330,7 +330,8 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
         cells = []
         for m in cfg.metrics:
             a, b = summary[r]["scratch"][m], summary[r]["nsmae"][m]
-            cells += [_cell(a, of=len(seeds)), _cell(b, of=len(seeds)), f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"]
+            gain = f"{(b['mean'] - a['mean']) * 100:+.1f}" if a["n"] and b["n"] else "-"
+            cells += [_cell(a, of=len(seeds)), _cell(b, of=len(seeds)), gain]
         lines.append(f"| {ratio * 100:g} % | " + " | ".join(cells) + " |")
     lines += ["", "Final training loss (summed loss terms, last quarter of each fine-tune: how well it fits its "
               "labelled frames):", "", "| labels | scratch | NS-MAE |", "| --- | --- | --- |"]
@@ -388,7 +389,8 @@ def _flags(config: str) -> dict:
 
 
 def _same_config(a: str, b: str) -> bool:
-    """Whether two config files resolve to the same settings (the ablation's default row is the study's pre-training)."""
+    """Whether two config files resolve to the same settings (the ablation's default row is the study's
+    pre-training)."""
     da, db = Config.fromfile(a).to_dict(), Config.fromfile(b).to_dict()
     for d in (da, db):
         d.pop("filename", None)

@@ -11,7 +11,8 @@ Builds the config's NSMAEPretrainer, loads CKPT (strict: every key must fit), re
 - ``rays.png``: sigma(t), T(t) and T(t) sigma(t) along a few rays with a lidar target.
 
 ``--mask-ratio`` overrides the image masker's ratio (e.g. 0.8 as in the paper's Fig. 4 (b)); ``--no-mask``
-renders the clean inputs. The plotting lives in :mod:`nsmae.visualization.render`.
+renders the clean inputs. The loading and rendering live in :mod:`nsmae.apis.inference`, the plotting in
+:mod:`nsmae.visualization.render`.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="torch device")
     args = ap.parse_args(argv)
 
-    from nsmae.visualization.render import visualize_render
+    from nsmae.apis import visualize_render
 
     try:
         written = visualize_render(args.config, args.checkpoint, args.out, index=args.index, split=args.split,

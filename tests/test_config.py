@@ -594,7 +594,8 @@ def test_custom_imports(tmp_path, monkeypatch, isolated_imports, module_place):
 
 def test_failed_custom_import(tmp_path, isolated_imports):
     path = write(tmp_path / "cfg.py", "custom_imports = dict(imports=['no_such_module_xyz'])\n")
-    with pytest.raises(ConfigError, match=r"cfg\.py: custom_imports cannot import 'no_such_module_xyz'.*sys\.path") as info:
+    with pytest.raises(ConfigError,
+                       match=r"cfg\.py: custom_imports cannot import 'no_such_module_xyz'.*sys\.path") as info:
         Config.fromfile(path)
     assert isinstance(info.value.__cause__, ImportError)
     assert Config.fromfile(path, import_custom_modules=False).custom_imports.imports == ["no_such_module_xyz"]

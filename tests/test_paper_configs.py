@@ -1,4 +1,4 @@
-"""Every paper-scale experiment config builds, reads the real frames and trains one step on them (SPEC.md section 6).
+"""Every paper-scale config (docs/method.md, "Results to reproduce") builds, reads the real frames, trains one step.
 
 The configs are the non-``_base_`` files of ``configs/`` whose train data is not the embedded ``data/synthetic``
 (BEVFusion / BEVDet / CenterPoint on nuScenes, the label-efficient and ablation rows, VFF-SECOND on KITTI). Each is
@@ -13,11 +13,12 @@ pointed at the real sample frames of ``../shared/data``:
   previous sweeps, so the 9-sweep configs load the keyframe alone.
 - KITTI (``data/kitti``): ``kitti_object_3frames`` converted with ``convert_kitti`` (one ``train`` split of three).
 
-Fast tests (no training step): the paper's settings read from each config and checked against SPEC.md written out
-here (optimiser, schedule, batch, masking, loss weights, geometry, label ratios and the iteration count of the
-label-efficient runs, the heads and metric of each task); each config's model builds and one item goes through its
-train pipeline at the paper's tensor sizes; each NS-MAE fine-tune's ``load_from`` names the export path of an
-existing pre-train config with the same embedding, and that export loads with only ``decoder.*`` / ``heads.*`` new.
+Fast tests (no training step): the paper's settings read from each config and checked against docs/method.md
+("Hyper-parameters") written out here (optimiser, schedule, batch, masking, loss weights, geometry, label ratios
+and the iteration count of the label-efficient runs, the heads and metric of each task); each config's model
+builds and one item goes through its train pipeline at the paper's tensor sizes; each NS-MAE fine-tune's
+``load_from`` names the export path of an existing pre-train config with the same embedding, and that export loads
+with only ``decoder.*`` / ``heads.*`` new.
 
 Slow tests (``-m slow``): ONE training step (train pipeline, batch of one, ``model.loss``, backward) per group of
 configs that build the same network on the same pipeline: ``load_from``, ``label_ratio``, schedule and evaluator do
@@ -40,10 +41,11 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_dataset, build_model, config_context
 from nsmae.config import Config
-from nsmae.registry import DATASETS, FUNCTIONS, MODELS
+from nsmae.registry import FUNCTIONS, MODELS
 from nsmae.runner.checkpoint import load_weights
-from nsmae.structures import MAP_LAYERS
+from nsmae.structures import MAP_LAYERS, Geometry
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / ".." / "shared" / "data"
@@ -108,16 +110,19 @@ def _embedding(cfg: Config) -> dict:
 
 def test_the_paper_configs_are_found_and_all_have_real_frames():
     names = {p.name for p in PAPER}
-    for expected in ("bevfusion-swint_9sweeps-256x704_20e_nuscenes.py", "bevfusion-swint_1sweep-128x352_20e_nuscenes.py",
+    for expected in ("bevfusion-swint_9sweeps-256x704_20e_nuscenes.py",
+                     "bevfusion-swint_1sweep-128x352_20e_nuscenes.py",
                      "bevdet-swint_20e_nuscenes.py", "bevdet-swint_40e_nuscenes.py",
-                     "centerpoint_voxel0075_9sweeps_20e_nuscenes.py", "bevfusion-swint_seg_9sweeps-256x704_20e_nuscenes.py",
+                     "centerpoint_voxel0075_9sweeps_20e_nuscenes.py",
+                     "bevfusion-swint_seg_9sweeps-256x704_20e_nuscenes.py",
                      "nsmae_bevfusion-swint_1sweep-128x352_pretrain_nuscenes.py", "vff-second_kitti.py",
                      "nsmae_vff-second_pretrain_kitti.py", "default_mask_color-depth-per-bev.py"):
         assert expected in names
     assert len([p for p in PAPER if "ablation_paper" in p.parts]) == 7
     assert len([p for p in PAPER if "label_efficient" in p.parts]) == 12
     for p in PAPER:
-        assert _data_root(_load(str(p))) in REAL_ROOTS, f"{p}: no real sample frames for data_root {_data_root(_load(str(p)))}"
+        root = _data_root(_load(str(p)))
+        assert root in REAL_ROOTS, f"{p}: no real sample frames for data_root {root}"
 
 
 # ------------------------------------------------------------------------------------------- the paper's settings
@@ -201,7 +206,11 @@ def _check_finetune(cfg: Config, path: Path):
     if "_seg_" in name:
         assert heads == {"map"} and cfg.val_evaluator["type"] == "BEVSegMetric"
         assert cfg.checkpoint["save_best"] == "mIoU"
-        assert m["heads"]["map"]["output_range"] == [-50.0, -50.0, 50.0, 50.0] and m["heads"]["map"]["resolution"] == 0.5
+        # the map grid is the geometry's: BEVFusion's [-50, 50] m at 0.5 m, stated once in the dataset base
+        geometry = Geometry.build(cfg.geometry)
+        assert geometry.map_range == (-50.0, -50.0, 50.0, 50.0) and geometry.map_resolution == 0.5
+        assert geometry.map_shape == (200, 200)
+        assert not {"output_range", "input_range", "resolution"} & set(m["heads"]["map"])
     else:
         assert heads == {"object"} and cfg.val_evaluator["type"] == "NuScenesMetric"
         assert cfg.checkpoint["save_best"] == "NDS"
@@ -214,14 +223,17 @@ def _check_nuscenes_geometry(cfg: Config, path: Path):
     # Table 1's two inputs; the Table 6 rows are all the 1-sweep 128 x 352 one
     small = "1sweep-128x352" in path.name or "ablation_paper" in path.parts
     emb = _embedding(cfg)
-    pcr, voxel = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], [0.075, 0.075, 0.2]
+    geometry = Geometry.build(cfg.geometry)
+    assert geometry.point_cloud_range == (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    assert geometry.voxel_size == (0.075, 0.075, 0.2)
     for split in ("train_dataloader", "val_dataloader"):
         vox = _step(cfg, "Voxelize", split)
-        assert vox["point_cloud_range"] == pcr and vox["voxel_size"] == voxel
+        assert "point_cloud_range" not in vox and "voxel_size" not in vox  # the dataset hands the geometry down
         pts = _step(cfg, "LoadPoints", split)
         assert pts["max_sweeps"] == (0 if small else 9)
     if emb.get("pts_middle_encoder"):
-        assert emb["pts_middle_encoder"]["sparse_shape"] == [41, 1440, 1440]
+        assert "sparse_shape" not in emb["pts_middle_encoder"]
+        assert geometry.sparse_shape == (41, 1440, 1440)
     if emb.get("view_transform"):
         size = [128, 352] if small else [256, 704]
         for split in ("train_dataloader", "val_dataloader"):
@@ -296,7 +308,8 @@ def real(tmp_path_factory) -> dict:
     convert_kitti(kitti_root, kitti_infos, progress=False)  # no ImageSets/: the three frames are one 'train' split
     return {
         "data/nuscenes": (nus, {"train": nus / "infos_train.json", "val": nus / "infos_val.json"}),
-        "data/kitti": (kitti_root, {"train": kitti_infos / "infos_train.json", "val": kitti_infos / "infos_train.json"}),
+        "data/kitti": (kitti_root, {"train": kitti_infos / "infos_train.json",
+                                    "val": kitti_infos / "infos_train.json"}),
     }
 
 
@@ -313,7 +326,7 @@ def _on_real_frames(cfg: Config, real: dict) -> Config:
 def _train_item(cfg: Config) -> tuple:
     np.random.seed(0)
     torch.manual_seed(0)
-    ds = DATASETS.build(copy.deepcopy(cfg.train_dataloader.dataset))
+    ds = build_dataset(cfg, "train")
     return ds, ds[0]
 
 
@@ -321,7 +334,7 @@ def _train_item(cfg: Config) -> tuple:
 def test_builds_and_reads_a_real_frame_at_paper_size(path, real):
     nusc = _data_root(_load(str(path))) == "data/nuscenes"
     cfg = _on_real_frames(_cfg(path), real)
-    model = MODELS.build(cfg.model)
+    model = build_model(cfg)
     assert sum(p.numel() for p in model.parameters()) > 1_000_000
     del model
     ds, item = _train_item(cfg)
@@ -339,7 +352,7 @@ def test_builds_and_reads_a_real_frame_at_paper_size(path, real):
     sparse = emb.get("pts_middle_encoder")
     if sparse:  # (z, y, x) inside the encoder's grid (z padded by one)
         assert sparse["in_channels"] == features
-        shape = torch.tensor(sparse["sparse_shape"])
+        shape = torch.tensor(Geometry.build(cfg.geometry).sparse_shape)
         assert (item["voxel_coords"] >= 0).all() and (item["voxel_coords"] < shape).all()
     assert len(item["gt_bboxes_3d"]) > 0 and len(item["gt_bboxes_3d"]) == len(item["gt_labels_3d"])
     aug = _step(cfg, "ImageAug3D")
@@ -380,13 +393,13 @@ PAIRS = _finetune_pairs()
 @pytest.mark.parametrize("pre, fine", PAIRS, ids=[f.stem for _, f in PAIRS])
 def test_nsmae_export_loads_into_the_finetune_config(pre, fine, tmp_path):
     torch.manual_seed(0)
-    pretrainer = MODELS.build(_cfg(pre).model)
+    pretrainer = build_model(_cfg(pre))
     with torch.no_grad():  # recognisable pre-trained values
         for p in pretrainer.embedding.parameters():
             p.add_(0.5)
     path = tmp_path / "embedding.pth"
     pretrainer.export_embedding(path)
-    detector = MODELS.build(_cfg(fine).model)
+    detector = build_model(_cfg(fine))
     report = load_weights(detector, path)
     assert report["unexpected"] == [] and report["shape_mismatch"] == []
     assert report["missing"] and all(k.startswith(("decoder.", "heads.")) for k in report["missing"])
@@ -439,7 +452,7 @@ def test_one_training_step_on_real_frames(group, real):
     if model_cfg["type"] != "NSMAEPretrainer":
         model_cfg["heads"] = copy.deepcopy(group["heads"])
     torch.manual_seed(0)
-    model = MODELS.build(model_cfg).train()
+    model = MODELS.build(model_cfg, path="model", context=config_context(cfg)).train()
     _, item = _train_item(cfg)
     batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([item])
     losses = model.loss(batch)
@@ -460,8 +473,9 @@ def test_one_training_step_on_real_frames(group, real):
     total.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
     # every trained part of the network that a loss reads gets a gradient from this step
-    camera = [n for n in ("img_backbone", "img_neck", "view_transform") if getattr(model.embedding, n, None) is not None]
-    rest = [n for n in ("pts_voxel_encoder", "pts_middle_encoder", "fuser") if getattr(model.embedding, n, None) is not None]
+    emb = model.embedding
+    camera = [n for n in ("img_backbone", "img_neck", "view_transform") if getattr(emb, n, None) is not None]
+    rest = [n for n in ("pts_voxel_encoder", "pts_middle_encoder", "fuser") if getattr(emb, n, None) is not None]
     if model_cfg["type"] == "NSMAEPretrainer":  # PER renders from the camera frustum alone, BEV from the fused map
         parts = camera + rest if "bev" in model.render_heads else camera
         parts_of = {f"render_heads.{k}": h for k, h in model.render_heads.items()}

@@ -3,9 +3,9 @@
 ``tests/test_configs.py`` only constructs the paper-size models; here the VFF-SECOND KITTI config runs end to end
 at full KITTI size on the CPU: the info converted from ``kitti_object_3frames`` with the converter's Python API,
 one training step (train pipeline, batch of 1, ``model.loss``, backward) and one ``model.predict`` on a
-test-pipeline item, whose ``kitti_anno`` is checked against the calibration file (float64 maths written here) and
-scored by :class:`~nsmae.evaluation.kitti.KittiMetric`. One step only: about 7 s for the step and 3 s for the
-prediction on this 2-core machine, 2 GB peak RSS.
+test-pipeline item, whose boxes as KITTI labels (the metric's ``kitti_annos``) are checked against the calibration
+file (float64 maths written here) and scored by :class:`~nsmae.evaluation.kitti.KittiMetric`. One step only: about
+7 s for the step and 3 s for the prediction on this 2-core machine, 2 GB peak RSS.
 """
 
 from __future__ import annotations
@@ -19,8 +19,10 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_dataset, build_metrics, build_model
 from nsmae.config import Config
-from nsmae.registry import DATASETS, FUNCTIONS, METRICS, MODELS
+from nsmae.evaluation.kitti import kitti_annos
+from nsmae.registry import FUNCTIONS
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI = REPO / ".." / "shared" / "data" / "kitti_object_3frames"
@@ -78,7 +80,7 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
     np.random.seed(0)
     torch.manual_seed(0)
     collate = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])
-    train = DATASETS.build(copy.deepcopy(cfg.train_dataloader.dataset))
+    train = build_dataset(cfg, "train")
     assert len(train) == 3 and train.classes == ("Car", "Pedestrian", "Cyclist")
     item = train[0]  # 000000: the pedestrian
     assert item["sample_token"] == "000000" and item["img"].shape == (1, 368, 1232, 3)
@@ -88,7 +90,7 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
     assert item["gt_labels_3d"].tolist() == [1]  # Pedestrian (8.7 m ahead: inside the range after augmentation)
     batch = collate([item])
 
-    model = MODELS.build(cfg.model).train()
+    model = build_model(cfg).train()
     losses = model.loss(batch)
     assert {"loss_cls", "loss_bbox", "loss_dir"} <= set(losses)
     for name, value in losses.items():
@@ -104,10 +106,10 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
     # one prediction on a test-pipeline item; an untrained model scores low, so keep every box the head proposes
     model_cfg = copy.deepcopy(cfg)
     model_cfg.merge_from_dict({"model.heads.object.score_thr": 0.0}, allow_new_keys=True)
-    model_eval = MODELS.build(model_cfg.model)
+    model_eval = build_model(model_cfg)
     model_eval.load_state_dict(model.state_dict())
     model_eval.eval()
-    val = DATASETS.build(copy.deepcopy(cfg.val_dataloader.dataset))
+    val = build_dataset(cfg, "val")
     vitem = val[2]  # 000002: a Car and a DontCare
     assert vitem["sample_token"] == "000002" and vitem["lidar_aug_matrix"].tolist() == np.eye(4).tolist()
     gt = vitem["gt_kitti_anno"]
@@ -118,8 +120,9 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
     preds = model_eval.predict(vbatch)
     assert len(preds) == 1
     pred = preds[0]
+    assert set(pred) == {"boxes_3d", "scores_3d", "labels_3d"}  # the lidar frame only
     boxes = pred["boxes_3d"].double().numpy()
-    anno = pred["kitti_anno"]
+    anno = kitti_annos(vbatch, preds, cfg.class_names)[0]  # what KittiMetric makes of it
     n = len(anno["name"])
     assert len(boxes) > 0 and 0 < n <= len(boxes)
     assert set(anno["name"].tolist()) <= {"Car", "Pedestrian", "Cyclist"}
@@ -135,7 +138,7 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
     assert (bbox[:, 0] >= 0).all() and (bbox[:, 2] <= 1242).all() and (bbox[:, 1] >= 0).all()
     assert (bbox[:, 3] <= 375).all() and (bbox[:, 2] >= bbox[:, 0]).all() and (bbox[:, 3] >= bbox[:, 1]).all()
 
-    metric = METRICS.build(cfg.val_evaluator)
+    metric = build_metrics(cfg)[0]
     metric.process(vbatch, preds)
     result = metric.compute_metrics(metric.results)
     assert set(result) == {f"{c}_{m}_{d}" for c in ("Car", "Pedestrian", "Cyclist") for m in ("bbox", "bev", "3d")
@@ -147,7 +150,7 @@ def test_vff_second_kitti_trains_and_predicts_at_full_size(kitti_cfg):
 def test_collate_keeps_kitti_gt_per_sample(kitti_cfg):
     """KittiMetric reads batch['gt_kitti_anno'] as a list of per-sample annotations; the collate must keep it so."""
     cfg = kitti_cfg
-    val = DATASETS.build(copy.deepcopy(cfg.val_dataloader.dataset))
+    val = build_dataset(cfg, "val")
     items = [val[0], val[1]]
     batch = FUNCTIONS.get(cfg.val_dataloader.collate_fn["type"])(items)
     assert isinstance(batch["gt_kitti_anno"], list) and len(batch["gt_kitti_anno"]) == 2
@@ -163,8 +166,8 @@ def test_vff_second_nsmae_pretrain_steps_on_kitti(kitti_cfg):
         cfg.merge_from_dict({f"{split}.dataset": kitti_cfg[split]["dataset"].to_dict()
                              if hasattr(kitti_cfg[split]["dataset"], "to_dict") else kitti_cfg[split]["dataset"]})
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model).train()
-    ds = DATASETS.build(copy.deepcopy(cfg.train_dataloader.dataset))
+    model = build_model(cfg).train()
+    ds = build_dataset(cfg, "train")
     batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([ds[1]])
     out = model.loss(batch)
     assert set(k for k in out if k.startswith("loss")) == {"loss_depth_bev"}

@@ -125,7 +125,8 @@ def test_run_lock_waits_for_a_live_holder_and_takes_a_dead_ones(tmp_path):
 def test_ablation_default_row_is_the_studys_own_pretraining(tmp_path):
     study = _study_module()
     base = "configs/nsmae/nsmae_bevfusion-tiny_pretrain_synthetic.py"
-    assert study._same_config(str(REPO / "configs/nsmae/ablation/default_mask_color-depth-per-bev.py"), str(REPO / base))
+    default_row = str(REPO / "configs/nsmae/ablation/default_mask_color-depth-per-bev.py")
+    assert study._same_config(default_row, str(REPO / base))
     assert not study._same_config(str(REPO / "configs/nsmae/ablation/a1_nomask_color.py"), str(REPO / base))
     r = _run(["--config", "configs/study/bevfusion-tiny_synthetic.py", "--ablation", "configs/nsmae/ablation/",
               "--seeds", "0", "--work-dir", str(tmp_path / "never-written"), "--dry-run"])

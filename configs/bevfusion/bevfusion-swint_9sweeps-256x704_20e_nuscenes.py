@@ -1,7 +1,7 @@
 # BEVFusion LC (camera + lidar) 3D detection on nuScenes at the paper's scale, trained from scratch (Table 1, 9 sweeps,
 # 256 x 704; also the 100 % column of Table 5): Swin-T + GeneralizedLSSFPN + LSS and the 0.075 m VoxelNet, ConvFuser,
 # SECOND + SECONDFPN, TransFusionHead (no map head: BEVFusion trains detection and segmentation as separate models).
-# 20 epochs, AdamW lr 1e-4, weight decay 0.01, one-cycle, gradient clip 35, no CBGS (SPEC.md section 4).
+# 20 epochs, AdamW lr 1e-4, weight decay 0.01, one-cycle, gradient clip 35, no CBGS (docs/method.md "Hyper-parameters").
 # Data: the converter's infos (configs/_base_/datasets/nuscenes_paper.py: 9 sweeps, six cameras at 256 x 704):
 #   python data_tools/convert_nuscenes.py --root data/nuscenes --version v1.0-trainval \
 #       --out data/nuscenes/nsmae_infos --max-sweeps 9

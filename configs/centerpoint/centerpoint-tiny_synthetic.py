@@ -4,19 +4,18 @@
 _base_ = ["../_base_/models/centerpoint_tiny.py", "../_base_/datasets/synthetic_tiny_det_eval.py",
           "../_base_/default_runtime.py", "../_base_/schedules/finetune_synthetic.py"]
 
-_voxelize = dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-                 max_voxels=40000)
+_voxelize = dict(type="Voxelize", max_num_points=10, max_voxels=40000)
 train_pipeline = [
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
     dict(type="GlobalRotScaleTrans", rot_range=[-0.3925, 0.3925], scale_ratio_range=[0.95, 1.05]),
     dict(type="RandomFlip3D"),
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="PointsRangeFilter"),
+    dict(type="ObjectRangeFilter"),
     _voxelize,
 ]
 test_pipeline = [
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="PointsRangeFilter"),
     _voxelize,
 ]
 train_dataloader = dict(batch_size=4, num_workers=1, dataset=dict(pipeline=train_pipeline))

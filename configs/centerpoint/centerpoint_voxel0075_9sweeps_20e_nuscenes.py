@@ -1,7 +1,8 @@
 # CenterPoint L (lidar only) on nuScenes at the paper's scale, trained from scratch (Table 3, CenterPoint, 9 sweeps):
 # the BEVFusion lidar branch as the embedding (mean VFE + the 0.075 m SECOND-layout sparse encoder, 256 x 180 x 180),
 # SECOND + SECONDFPN and CenterHead with the six task groups (mmdet3d's centerpoint_voxel0075 recipe). No GT-database
-# sampler (SPEC.md: no label-based augmentation) and no CBGS. 20 epochs, AdamW 1e-4, one-cycle, 2 per GPU on 8 GPUs.
+# sampler (docs/method.md, "Hyper-parameters": no label-based augmentation) and no CBGS. 20 epochs, AdamW 1e-4,
+# one-cycle, 2 per GPU on 8 GPUs.
 # A lidar-only pipeline: no images are read. The points are loaded exactly as in the NS-MAE pre-training of this
 # embedding (nuscenes_paper.py: intensity mapped to [0, 1], points within 1 m of the sensor dropped, time lag), so
 # the pre-trained lidar encoder sees the same input; the global augmentation is CenterPoint's.
@@ -13,16 +14,14 @@ train_pipeline = [
     _points,
     dict(type="GlobalRotScaleTrans", rot_range=[-0.3925, 0.3925], scale_ratio_range=[0.95, 1.05]),
     dict(type="RandomFlip3D", flip_ratio_bev_horizontal=0.5, flip_ratio_bev_vertical=0.5),
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=120000),
+    dict(type="PointsRangeFilter"),
+    dict(type="ObjectRangeFilter"),
+    dict(type="Voxelize", max_num_points=10, max_voxels=120000),
 ]
 test_pipeline = [
     _points,
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=160000),
+    dict(type="PointsRangeFilter"),
+    dict(type="Voxelize", max_num_points=10, max_voxels=160000),
 ]
 train_dataloader = dict(batch_size=2, dataset=dict(pipeline=train_pipeline))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline))

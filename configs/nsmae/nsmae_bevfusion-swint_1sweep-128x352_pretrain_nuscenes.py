@@ -1,5 +1,5 @@
 # NS-MAE pre-training of the paper's BEVFusion embedding on nuScenes with 1 lidar sweep (the keyframe) and 128 x 352
-# images (Table 1, first row; Table 6, "Default"): 50 % of 4 x 4 image patches masked (SPEC.md: s = 4 at 128 x 352),
+# images (Table 1, first row; Table 6, "Default"): 50 % of 4 x 4 image patches masked (docs/method.md, "Masking"),
 # 90 % of the non-empty voxels dropped uniformly (single sweep), colour (p=2, weight 1e4), perspective depth and BEV
 # depth (p=1, weight 1e-2) rendered and supervised; 50 epochs, AdamW 1e-4, weight decay 0.01, one-cycle, 2 per GPU on
 # 8 GPUs (16 in all), early stopping on the validation perspective depth error. It is

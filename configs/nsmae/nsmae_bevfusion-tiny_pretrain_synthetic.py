@@ -1,5 +1,5 @@
 # NS-MAE pre-training of the tiny BEVFusion-like embedding on the embedded synthetic
-# dataset (CPU size). The paper's recipe (SPEC.md sections 2-4) at small scale: 50 %
+# dataset (CPU size). The paper's recipe (docs/method.md, "Pipeline" to "Hyper-parameters") at small scale: 50 %
 # of 4x4 image patches and 90 % of the non-empty voxels masked; colour, perspective
 # depth and BEV depth rendered and supervised (p = 2, 1, 1).
 #
@@ -15,7 +15,6 @@ _base_ = ["../_base_/models/bevfusion_tiny.py", "../_base_/default_runtime.py",
 # (seen: with the image masked, every sigma logit was negative at initialisation, sigma = 0
 # on every ray and no gradient reached any parameter; the config test catches it).
 sigma_activation = "softplus"
-bev_height_bins = int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2]))
 model = dict(
     _delete_=True,
     type="NSMAEPretrainer",
@@ -28,8 +27,7 @@ model = dict(
         per=dict(type="PerspectiveRenderHead", in_channels=camera_channels, hidden_channels=32, num_layers=1,
                  dbound=dbound, out_channels=3, upsample=2, sigma_activation=sigma_activation),
         bev=dict(type="BEVRenderHead", in_channels=64, hidden_channels=32, num_layers=1,
-                 point_cloud_range=point_cloud_range, num_height_bins=bev_height_bins,
-                 sigma_activation=sigma_activation),
+                 sigma_activation=sigma_activation),  # one height bin per voxel layer of the geometry
     ),
     losses=dict(
         color=dict(type="ReconstructionLoss", p=2, weight=1.0, modality="color", channel_dim=2),

@@ -4,7 +4,6 @@
 # and supervised (p=1).
 _base_ = ["../_base_/datasets/kitti_paper.py", "../_base_/default_runtime.py",
           "../_base_/schedules/pretrain_50e.py"]
-bev_height_bins = int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2]))
 model = dict(
     _delete_=True,
     type="NSMAEPretrainer",
@@ -14,8 +13,7 @@ model = dict(
         voxel=dict(type="VoxelMasker", ratio=0.9),
     ),
     render_heads=dict(
-        bev=dict(type="BEVRenderHead", in_channels=256, hidden_channels=256, num_layers=0, kernel_size=3,
-                 point_cloud_range=point_cloud_range, num_height_bins=bev_height_bins),
+        bev=dict(type="BEVRenderHead", in_channels=256, hidden_channels=256, num_layers=0, kernel_size=3),
     ),
     losses=dict(depth_bev=dict(type="ReconstructionLoss", p=1, weight=1.0, modality="depth_bev")),
 )

@@ -6,12 +6,11 @@ __version__ = "0.1.0"
 
 # The sub-packages whose import registers built-in modules in the registries.
 _REGISTERING_PACKAGES = (
-    "nsmae.runner.data",
     "nsmae.models",
     "nsmae.datasets",
     "nsmae.pipelines",
     "nsmae.evaluation",
-    "nsmae.visualization",
+    "nsmae.runner.hooks",
 )
 
 

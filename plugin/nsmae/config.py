@@ -483,7 +483,8 @@ def _split_key(key: str) -> list[str]:
 def _unknown_key(full_key: str, where: str, part: str, available: Iterable[Any]) -> ConfigError:
     available = list(available)
     return ConfigError(
-        f"cannot override {full_key!r}: {where or 'the top level'} has no key {part!r}.{_did_you_mean(part, available)} "
+        f"cannot override {full_key!r}: {where or 'the top level'} has no key {part!r}."
+        f"{_did_you_mean(part, available)} "
         f"Keys there: {_key_list(available)}. (New keys are refused so that a typo cannot pass silently; "
         f"pass --allow-new-keys (allow_new_keys=True in code) to add one.)"
     )

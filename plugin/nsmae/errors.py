@@ -4,6 +4,16 @@ Every error a user can cause by what they pass in derives from
 :class:`NsmaeError`. The command-line entry points print such an error as one
 paragraph (no traceback) and exit non-zero; any other exception is a bug and
 keeps its traceback.
+
+The rule for choosing: raise an :class:`NsmaeError` subclass only where the
+cause is something the user supplied -- a config value or two config entries
+that disagree, a data or info file, a batch key that the config's pipeline did
+not make, a command-line argument -- and say in the message what to change.
+A check of what calling code hands over (a tensor of the wrong shape, dtype or
+device, a wrong-typed argument: an internal contract of an op or a module's
+``forward``) raises ``ValueError`` (wrong value or shape) or ``TypeError``
+(wrong type), so that a bug in new code shows its traceback instead of reading
+like a bad dataset.
 """
 
 

@@ -9,10 +9,12 @@ the same directory, is flushed and fsync'ed, then renamed over the target
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -87,6 +89,28 @@ def json_safe(obj: Any) -> Any:
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
+
+
+def npz_bytes(**arrays: Any) -> bytes:
+    """The bytes of an ``np.savez_compressed`` archive of ``arrays``, with fixed zip timestamps.
+
+    The same arrays give the same bytes on every run (``savez_compressed`` stamps each member with the
+    current time), so written rasters can be compared by hash. Members are opened with
+    ``force_zip64=True``: a member written through ``ZipFile.open`` has no size known in advance, and
+    without zip64 headers the stream raises ``RuntimeError`` once a member passes 2 GiB (a large map
+    raster can); ``np.load`` reads both forms. This was the synthetic writer's copy; the nuScenes
+    converter's copy lacked the flag.
+    """
+    import numpy as np  # local: keep this module importable without the heavy stack
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
+    return buf.getvalue()
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 1) -> None:

@@ -157,7 +157,8 @@ class Registry:
             f"{self.name}: 'type' must be a registered name or a class, got {obj_type!r} (config path: {path})"
         )
 
-    def build(self, cfg: Mapping | None, default_args: Mapping | None = None, *, path: str | None = None):
+    def build(self, cfg: Mapping | None, default_args: Mapping | None = None, *, path: str | None = None,
+              context: Mapping | None = None):
         """Build an object from ``cfg`` (a dict with ``type``).
 
         Args:
@@ -166,6 +167,10 @@ class Registry:
             default_args: keyword arguments used where ``cfg`` does not set them.
             path: the config path for error messages; taken from the config
                 dict itself (``nsmae.config.ConfigDict``) when not given.
+            context: what a parent hands down to the parts it builds (``geometry``,
+                ``classes``): each entry is passed only where the constructor has a
+                parameter of that name and ``cfg`` does not set it, so one call can
+                build any part, whether it needs the geometry or not.
         """
         if cfg is None:
             return None
@@ -182,6 +187,11 @@ class Registry:
                 f"Add type='<registered name>'."
             )
         obj_cls = self._resolve(args.pop("type"), path)
+        if context:
+            takes = _parameter_names(obj_cls)
+            for k, v in context.items():
+                if k in takes:
+                    args.setdefault(k, v)
         self._check_kwargs(obj_cls, args, path)
         token = _BUILD_STACK.set(_BUILD_STACK.get() + (path,))
         try:
@@ -217,7 +227,8 @@ class Registry:
                 hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
             raise BuildError(
                 f"{self.name}: {_type_name(obj_cls)} at config path {path} got unexpected "
-                f"argument{'s' if len(bad) > 1 else ''} {', '.join(hints)}; it accepts: {', '.join(accepted) or 'nothing'}."
+                f"argument{'s' if len(bad) > 1 else ''} {', '.join(hints)}; it accepts: "
+                f"{', '.join(accepted) or 'nothing'}."
             )
         missing = [
             n for n, p in params.items()
@@ -230,6 +241,15 @@ class Registry:
                 f"{self.name}: {_type_name(obj_cls)} at config path {path} is missing required "
                 f"argument{'s' if len(missing) > 1 else ''} {', '.join(repr(m) for m in missing)}."
             )
+
+
+def _parameter_names(obj_cls: Callable) -> set[str]:
+    try:
+        params = inspect.signature(obj_cls).parameters
+    except (TypeError, ValueError):
+        return set()
+    return {n for n, p in params.items()
+            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)}
 
 
 def build_from_cfg(cfg: Mapping | None, registry: Registry, default_args: Mapping | None = None):

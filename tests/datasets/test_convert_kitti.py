@@ -12,22 +12,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from nsmae.datasets import MultiModalDataset
-from nsmae.datasets.converters.kitti import (
-    convert_kitti,
-    crop_to_image,
-    kitti_anno_from_info,
-    kitti_camera_geometry,
-    kitti_difficulty,
-    lidar_to_kitti_camera_boxes,
-    read_kitti_calib,
-)
+from nsmae.datasets.converters.kitti import convert_kitti, crop_to_image, kitti_difficulty, read_kitti_calib
 from nsmae.datasets.infos import load_infos
 from nsmae.errors import DataError
-from nsmae.evaluation.kitti import KittiMetric, read_kitti_label
+from nsmae.evaluation.kitti import KittiMetric
 from nsmae.pipelines import LoadMultiViewImages, LoadPoints
-from nsmae.structures import KITTI_CLASSES
+from nsmae.structures import (
+    KITTI_CLASSES,
+    kitti_anno_from_info,
+    kitti_camera_geometry,
+    lidar_to_kitti_camera_boxes,
+    read_kitti_label,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / ".." / "shared" / "data"
@@ -209,15 +208,28 @@ def test_kitti_infos_fields_and_boxes(kitti_infos):
 
 
 def test_infos_feed_the_kitti_metric(kitti_infos):
-    _, info_file = kitti_infos
-    samples = load_infos(info_file)["data_list"]
-    gts = [kitti_anno_from_info(s) for s in samples]
-    preds = [{"kitti_anno": {**{k: v for k, v in g.items() if k not in ("truncated", "occluded", "alpha")},
-                             "score": np.ones(len(g["name"]))}} for g in gts]
+    """The dataset's items carry what KittiMetric reads; the infos' lidar-frame boxes, predicted back, come out
+    as the label lines they were converted from."""
+    root, info_file = kitti_infos
+    ds = MultiModalDataset(root, info_file, classes=KITTI_CLASSES)
+    items = [ds.get_data_info(i) for i in range(len(ds))]
+    batch = {"gt_kitti_anno": [it["gt_kitti_anno"] for it in items],
+             "sample_token": [it["sample_token"] for it in items]}
+    for key in ("kitti_lidar2rect", "kitti_P2", "img_sizes"):
+        batch[key] = torch.as_tensor(np.stack([it[key] for it in items]))
+    annos = [s["annos"] for s in load_infos(info_file)["data_list"]]
+    preds = [{"boxes_3d": torch.as_tensor(np.asarray(a["gt_boxes"], np.float64)),
+              "scores_3d": torch.ones(len(a["gt_names"])),
+              "labels_3d": torch.as_tensor([KITTI_CLASSES.index(n) for n in a["gt_names"]])} for a in annos]
     metric = KittiMetric()
-    metric.process({"gt_kitti_anno": gts}, preds)
+    metric.process(batch, preds)
     out = metric.compute_metrics(metric.results)
     assert set(out) >= {"Car_3d_moderate", "Pedestrian_bev_easy", "Cyclist_bbox_hard"}
+    for r, g, a in zip(metric.results, batch["gt_kitti_anno"], annos):
+        rows = np.asarray(a["kitti"]["box_index"]) >= 0  # the label lines that became boxes
+        assert r["dt"]["name"].tolist() == g["name"][rows].tolist()
+        np.testing.assert_allclose(r["dt"]["location"], g["location"][rows], atol=1e-9)
+        np.testing.assert_allclose(r["dt"]["dimensions"], g["dimensions"][rows], atol=1e-9)
     with pytest.raises(DataError, match="has no annos.kitti"):
         kitti_anno_from_info({"token": "x"})
 

@@ -29,9 +29,8 @@ from nsmae.datasets.converters.nuscenes import (
     load_tables,
     sensor_frame_rotation,
 )
-from nsmae.datasets.nusc_format import global_boxes_to_lidar, lidar_boxes_to_global, nusc_gt_boxes
 from nsmae.errors import DataError
-from nsmae.structures import NUSCENES_CAMERAS
+from nsmae.structures import NUSCENES_CAMERAS, global_boxes_to_lidar, lidar_boxes_to_global, nusc_gt_boxes
 
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 LYFT = SHARED / "mmdet3d_testdata" / "lyft"
@@ -426,7 +425,8 @@ def test_map_rasters(release):
     # the pipeline's map loader reads them
     from nsmae.pipelines import LoadMapMasks
 
-    ds = MultiModalDataset(root, root / "infos" / "infos_train.json", pipeline=[LoadMapMasks()], test_mode=True)
+    ds = MultiModalDataset(root, root / "infos" / "infos_train.json", pipeline=[LoadMapMasks(geometry=None)],
+                           test_mode=True)
     assert np.array_equal(ds[0]["gt_masks_bev"], masks)
 
 
@@ -574,7 +574,7 @@ def test_lyft_cameras_match_mmdet3d_info(lyft):
 @need_lyft
 def test_lyft_boxes_are_the_devkit_transform_and_go_back_to_the_table(lyft):
     """Independent float64 devkit maths (translate / rotate by the inverse poses, quaternion_yaw) == ours;
-    nusc_format's lidar -> global gives the table's translation and size to 1e-6 and its heading to the tilt."""
+    structures.nuscenes' lidar -> global gives the table's translation and size to 1e-6 and its heading to the tilt."""
     infos, _, _ = lyft
     s = infos["data_list"][0]
     tv = LYFT_ROOT / "v1.01-train"

@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.datasets import MultiModalDataset, label_subset, lidar_boxes_to_nusc
+from nsmae.datasets import MultiModalDataset, label_subset, multimodal_collate
 from nsmae.errors import ConfigError, DataError
 from nsmae.evaluation.nuscenes import NuScenesMetric, evaluate_nuscenes
-from nsmae.pipelines import multimodal_collate
 from nsmae.registry import DATASETS, FUNCTIONS
-from nsmae.structures import CLASSES, MAP_LAYERS
+from nsmae.structures import CLASSES, MAP_LAYERS, lidar_boxes_to_nusc
 
 K = [[60.0, 0.0, 63.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]]
 H, W = 64, 128
@@ -167,7 +166,8 @@ def test_escaping_path_is_refused_when_loading(tmp_path):
     infos["data_list"][0]["lidar"]["path"] = "samples/LIDAR_TOP/link.bin"
     info.write_text(json.dumps(infos))
     ds = MultiModalDataset(tmp_path / "root", "infos_train.json")
-    with pytest.raises(DataError, match=r"infos_train\.json: field data_list\[0\]\.lidar\.path: .*outside the data root"):
+    with pytest.raises(DataError,
+                       match=r"infos_train\.json: field data_list\[0\]\.lidar\.path: .*outside the data root"):
         ds[0]
 
 
@@ -203,23 +203,26 @@ def test_nusc_gt_and_perfect_predictions_score_one(root):
 
 
 def test_full_pipeline_batch(root):
-    pcr = [-20.0, -20.0, -2.0, 20.0, 20.0, 2.0]
+    # the dataset hands its geometry to every step that takes one: the range filters, the BEV depth target and
+    # the voxels on [-20, 20]^2 at 0.5 m, the map masks on [-10, 10]^2 at 0.5 m
+    geometry = dict(point_cloud_range=[-20.0, -20.0, -2.0, 20.0, 20.0, 2.0], voxel_size=[0.5, 0.5, 0.5],
+                    map_range=[-10.0, -10.0, 10.0, 10.0], map_resolution=0.5)
     pipeline = [
         dict(type="LoadMultiViewImages", to_float32=False),
         dict(type="LoadPoints", use_dims=4, max_sweeps=1),
-        dict(type="LoadMapMasks", bev_range=[-10.0, -10.0, 10.0, 10.0], resolution=0.5),
+        dict(type="LoadMapMasks"),
         dict(type="ImageAug3D", final_dim=(32, 96), resize_lim=(0.75, 0.85), bot_pct_lim=(0.0, 0.1),
              rot_lim=(-5.0, 5.0), rand_flip=True, is_train=True),
         dict(type="GlobalRotScaleTrans", rot_range=(-0.3, 0.3), scale_ratio_range=(0.95, 1.05)),
         dict(type="RandomFlip3D"),
-        dict(type="PointsRangeFilter", point_cloud_range=pcr),
-        dict(type="ObjectRangeFilter", point_cloud_range=pcr),
+        dict(type="PointsRangeFilter"),
+        dict(type="ObjectRangeFilter"),
         dict(type="ObjectNameFilter", classes=list(CLASSES)),
-        dict(type="MakeDepthTargets", downsample=4, point_cloud_range=pcr, voxel_size=[0.5, 0.5, 0.5]),
-        dict(type="Voxelize", point_cloud_range=pcr, voxel_size=[0.5, 0.5, 0.5], max_num_points=5),
+        dict(type="MakeDepthTargets", downsample=4),
+        dict(type="Voxelize", max_num_points=5),
         dict(type="NormalizeImages"),
     ]
-    ds = MultiModalDataset(root, "infos_train.json", pipeline=pipeline, test_mode=True)
+    ds = MultiModalDataset(root, "infos_train.json", pipeline=pipeline, test_mode=True, geometry=geometry)
     np.random.seed(0)
     loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=FUNCTIONS.get("multimodal_collate"))
     batch = next(iter(loader))
@@ -238,9 +241,10 @@ def test_full_pipeline_batch(root):
     assert len(batch["gt_nusc_boxes"]) == 2 and batch["ego_translation"].shape == (2, 3)
     assert (batch["depth_per_target"][batch["depth_per_valid"]] > 0).all()
     assert batch["depth_per_valid"].any() and batch["depth_bev_valid"].any()
-    # the batch carries what NuScenesMetric reads; no predictions: every GT box is missed
+    # the batch carries what NuScenesMetric reads (tokens, poses, GT); no detections: every GT box is missed
     metric = NuScenesMetric()
-    metric.process(batch, [[], []])
+    none = {"boxes_3d": torch.zeros(0, 9), "scores_3d": torch.zeros(0), "labels_3d": torch.zeros(0, dtype=torch.long)}
+    metric.process(batch, [none, none])
     scores = metric.evaluate()
     assert scores["mAP"] == 0.0 and "NDS" in scores
 

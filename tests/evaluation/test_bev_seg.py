@@ -9,6 +9,11 @@ import torch
 from nsmae.errors import ConfigError, DataError
 from nsmae.evaluation.bev_seg import MAP_CLASSES, BEVSegMetric, bev_seg_counts, summarize_bev_seg
 from nsmae.registry import METRICS
+from nsmae.structures import Geometry
+
+#: BEVFusion's nuScenes grid and its map grid: [-50, 50] m at 0.5 m, 200 x 200 cells.
+NUSCENES_GEOMETRY = Geometry([-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], [0.075, 0.075, 0.2],
+                             map_range=[-50.0, -50.0, 50.0, 50.0], map_resolution=0.5)
 
 
 def test_counts_by_hand():
@@ -59,8 +64,9 @@ def test_summary_best_threshold_and_means():
 
 
 def test_metric_accumulates_over_batches_not_per_sample():
-    metric = METRICS.build({"type": "BEVSegMetric", "grid_size": (2, 2), "prefix": "val/"})
-    assert isinstance(metric, BEVSegMetric)
+    geometry = dict(point_cloud_range=[-1, -1, -1, 1, 1, 1], voxel_size=[1, 1, 1], map_resolution=1.0)
+    metric = METRICS.build({"type": "BEVSegMetric", "prefix": "val/"}, context={"geometry": geometry})
+    assert isinstance(metric, BEVSegMetric) and metric.grid_size == (2, 2)
     c = len(MAP_CLASSES)
     # Batch 1: drivable_area all predicted 0.9, GT all 1 -> 4 TP. Batch 2: predicted 0.9 on 1 pixel of 4 GT
     # pixels -> 1 TP, 3 FN. Dataset IoU 5 / 8 (the mean of per-sample IoUs would be (1 + 0.25) / 2).
@@ -81,10 +87,15 @@ def test_metric_accumulates_over_batches_not_per_sample():
 
 
 def test_metric_checks_shapes_and_keys():
-    metric = BEVSegMetric()
+    metric = BEVSegMetric(geometry=NUSCENES_GEOMETRY)
+    assert metric.grid_size == (200, 200) and metric.map_classes == MAP_CLASSES
     gt = torch.zeros(1, 6, 200, 200)
-    with pytest.raises(DataError, match=r"shape \(6, 100, 100\)"):
+    with pytest.raises(DataError, match=r"shape \(6, 100, 100\); expected \(C, Y, X\) = \(6, 200, 200\)"):
         metric.process({"gt_masks_bev": gt}, [{"masks_bev": torch.zeros(6, 100, 100)}])
+    unchecked = BEVSegMetric()  # no geometry: no grid of its own, the GT and the prediction must still agree
+    assert unchecked.grid_size is None
+    with pytest.raises(DataError, match="same shape"):
+        unchecked.process({"gt_masks_bev": gt}, [{"masks_bev": torch.zeros(6, 100, 100)}])
     with pytest.raises(DataError, match="masks_bev"):
         metric.process({"gt_masks_bev": gt}, [{}])
     with pytest.raises(ConfigError):

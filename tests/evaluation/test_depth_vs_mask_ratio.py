@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
-from nsmae.registry import MODELS
+from nsmae.apis import build_model
 from nsmae.runner.checkpoint import atomic_torch_save
 
 REPO = Path(__file__).resolve().parents[2]
@@ -25,7 +25,7 @@ def _tool():
 def test_depth_vs_mask_ratio_writes_plot_and_numbers(tmp_path, synthetic_root, tiny_pretrain_cfg):
     register_all_modules()
     torch.manual_seed(0)
-    model = MODELS.build(tiny_pretrain_cfg.model)
+    model = build_model(tiny_pretrain_cfg)
     ckpt = tmp_path / "model.pth"
     atomic_torch_save({"state_dict": model.state_dict()}, ckpt)
     opts = [f"val_dataloader.dataset.data_root={synthetic_root}", "val_dataloader.num_workers=0"]

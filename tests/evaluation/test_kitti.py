@@ -13,19 +13,18 @@ import pytest
 import torch
 
 from nsmae.errors import DataError
-from nsmae.evaluation import kitti
-from nsmae.evaluation.kitti import (
-    MIN_OVERLAPS,
-    KittiMetric,
-    evaluate_kitti,
+from nsmae.evaluation.kitti import MIN_OVERLAPS, KittiMetric, evaluate_kitti, kitti_annos, main
+from nsmae.evaluation.kitti import metric as kitti_metric
+from nsmae.ops import box_iou_3d, box_iou_rotated_bev
+from nsmae.registry import METRICS
+from nsmae.structures import (
+    KITTI_CLASSES,
     kitti_to_nsmae_boxes,
-    main,
+    lidar_boxes_to_kitti_anno,
     nsmae_to_kitti_boxes,
     read_kitti_label,
     write_kitti_label,
 )
-from nsmae.ops import box_iou_3d, box_iou_rotated_bev
-from nsmae.registry import METRICS
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_object_3frames"
 LABELS = DATA / "training" / "label_2"
@@ -463,7 +462,7 @@ def test_vectorised_matching_equals_scalar_loops():
     relevant = {"car", "van", "pedestrian", "person_sitting", "cyclist"}
     nonzero = 0
     for metric in ("bbox", "bev", "3d"):
-        overlaps = kitti._frame_overlaps(gts, dts, metric, relevant)
+        overlaps = kitti_metric._frame_overlaps(gts, dts, metric, relevant)
         for cls in ("Car", "Pedestrian", "Cyclist"):
             for d in range(3):
                 ref = _reference_ap(gts, dts, overlaps, cls, d, metric)
@@ -473,34 +472,71 @@ def test_vectorised_matching_equals_scalar_loops():
 
 
 # ----------------------------------------------------------------------------------- metric
-def test_kitti_metric_flat_names():
-    frames = [_anno([_obj(x=-5.0, u=100.0 + i), _obj("Pedestrian", x=3.0, u=500.0)]) for i in range(41)]
+# A KITTI-like camera: lidar x forward, y left, z up -> camera x right, y down, z forward, 1.7 m below the
+# lidar; P2 with a 700 px focal length (and a stereo offset column) for a 1242 x 375 image.
+_LIDAR2RECT = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27], [0, 0, 0, 1]])
+_P2 = np.array([[700.0, 0.0, 620.0, 45.0], [0.0, 700.0, 180.0, 0.2], [0.0, 0.0, 1.0, 0.003], [0, 0, 0, 1]])
+
+
+def _lidar_frames(n=41):
+    """n frames of a Car and a Pedestrian in the lidar frame, their detector outputs and their GT labels."""
+    preds, gts = [], []
+    for i in range(n):
+        boxes = np.array([[20.0 + 0.1 * i, 4.0, -0.9, 3.9, 1.6, 1.5, 0.1, 0.0, 0.0],
+                          [15.0, -3.0, -0.85, 0.8, 0.6, 1.7, 1.2, 0.0, 0.0]])
+        labels = np.array([KITTI_CLASSES.index("Car"), KITTI_CLASSES.index("Pedestrian")])
+        preds.append({"boxes_3d": torch.as_tensor(boxes, dtype=torch.float32), "scores_3d": torch.tensor([0.9, 0.8]),
+                      "labels_3d": torch.as_tensor(labels)})
+        gt = lidar_boxes_to_kitti_anno(boxes.astype(np.float32), [1.0, 1.0], labels, KITTI_CLASSES, _LIDAR2RECT,
+                                       _P2, (375, 1242))
+        gts.append({k: v for k, v in gt.items() if k != "score"})
+    return preds, gts
+
+
+def _kitti_batch(preds, gts, start, stop):
+    b = stop - start
+    return {"gt_kitti_anno": gts[start:stop], "sample_token": [f"{i:06d}" for i in range(start, stop)],
+            "kitti_lidar2rect": torch.as_tensor(_LIDAR2RECT).expand(b, 4, 4),
+            "kitti_P2": torch.as_tensor(_P2).expand(b, 4, 4), "img_sizes": torch.tensor([[[375, 1242]]] * b)}
+
+
+def test_kitti_metric_flat_names(tmp_path):
+    preds, gts = _lidar_frames()
+    assert all((g["bbox"][:, 3] - g["bbox"][:, 1] > 40).all() and len(g["name"]) == 2 for g in gts)  # both easy
     metric = METRICS.build(dict(type="KittiMetric", prefix="val/"))
     assert isinstance(metric, KittiMetric)
     for start in range(0, 41, 8):
-        batch = {"gt_kitti_anno": frames[start : start + 8]}
-        preds = [
-            {
-                "kitti_anno": {  # tensors and lists; no truncated / occluded / alpha (optional)
-                    k: torch.as_tensor(v) if k != "name" else list(v)
-                    for k, v in _as_prediction(f).items()
-                    if k not in ("truncated", "occluded", "alpha")
-                }
-            }
-            for f in batch["gt_kitti_anno"]
-        ]
-        metric.process(batch, preds)
+        stop = min(start + 8, 41)
+        metric.process(_kitti_batch(preds, gts, start, stop), preds[start:stop])
     out = metric.evaluate()
     assert len(out) == 27
     assert out["val/Car_3d_moderate"] == pytest.approx(100.0)
     assert out["val/Pedestrian_bev_easy"] == pytest.approx(100.0)
     assert out["val/Cyclist_bbox_hard"] == 0.0  # no Cyclist GT
+    # the labels written at test time read back as the metric's predictions (to the file's 4 decimals)
+    note = metric.format_results(metric.results, tmp_path / "results.json")
+    assert note == f"KITTI labels written to {tmp_path / 'results_kitti'}/"
+    back = read_kitti_label(tmp_path / "results_kitti" / "000040.txt", with_score=True)
+    assert back["name"].tolist() == ["Car", "Pedestrian"]
+    np.testing.assert_allclose(back["location"], metric.results[40]["dt"]["location"], atol=1e-4)
     with pytest.raises(DataError, match="gt_kitti_anno"):
         metric.process({}, [])
-    with pytest.raises(DataError, match=r"predictions\[0\] has no 'kitti_anno'"):
-        metric.process({"gt_kitti_anno": frames[:1]}, [{}])
-    with pytest.raises(DataError, match="lacks \\['score'\\]"):
-        metric.process({"gt_kitti_anno": frames[:1]}, [{"kitti_anno": frames[0]}])
+    with pytest.raises(DataError, match=r"predictions\[0\] needs \['boxes_3d'"):
+        metric.process(_kitti_batch(preds, gts, 0, 1), [{}])
+    with pytest.raises(DataError, match="kitti_lidar2rect / kitti_P2 or the camera matrices"):
+        metric.process({"gt_kitti_anno": gts[:1]}, preds[:1])
+
+
+def test_kitti_annos_from_camera_0_without_kitti_calibration():
+    """A non-KITTI batch: camera 0's lidar2cam and intrinsics give the same labels as the KITTI matrices."""
+    preds, gts = _lidar_frames(2)
+    kitti = kitti_annos(_kitti_batch(preds, gts, 0, 2), preds)
+    cams = {"lidar2cam": torch.as_tensor(_LIDAR2RECT).expand(2, 3, 4, 4), "lidar2img": torch.zeros(2, 3, 4, 4),
+            "cam_intrinsic": torch.as_tensor(_P2).expand(2, 3, 4, 4),
+            "img_sizes": torch.tensor([[[375, 1242]] * 3] * 2)}
+    for a, b in zip(kitti, kitti_annos(cams, preds)):
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    np.testing.assert_allclose(kitti[0]["location"], gts[0]["location"])
 
 
 # -------------------------------------------------------------------------------------- CLI

@@ -9,17 +9,19 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from nsmae.errors import DataError
 from nsmae.evaluation.nuscenes import (
     DETECTION_CVPR_2019,
-    DETECTION_NAMES,
     NuScenesMetric,
     evaluate_nuscenes,
     flatten_nuscenes_metrics,
     main,
+    submission_boxes,
 )
 from nsmae.registry import METRICS
+from nsmae.structures import CLASSES, lidar_boxes_to_nusc
 
 ATTR = {"car": "vehicle.parked", "truck": "vehicle.moving", "bus": "vehicle.stopped", "trailer": "vehicle.parked",
         "construction_vehicle": "vehicle.parked", "pedestrian": "pedestrian.moving", "motorcycle": "cycle.with_rider",
@@ -70,7 +72,7 @@ def test_hand_worked_ap_and_tp_errors():
     # at conf 0.8 and (a + b) / 2 at conf 0.7 (b = 0.3): e(r) = a on r <= 0.5, (a + b) / 2 + (1 - r)(a - b) on
     # [0.5, 1]. calc_tp averages r = 0.11 .. 1.00: (40 a + 50 (a + b) / 2 + 12.25 (a - b)) / 90.
     assert m["per_class_tp"]["car"]["trans_err"] == pytest.approx((77.25 * 0.1 + 12.75 * 0.3) / 90, abs=1e-9)
-    for name in DETECTION_NAMES[1:]:
+    for name in CLASSES[1:]:
         assert m["ap"][name] == {"0.5": 0.0, "1.0": 0.0, "2.0": 0.0, "4.0": 0.0}
     assert m["mAP"] == pytest.approx(32.45 / 81 / 10, abs=1e-12)
     assert m["num_gt"]["car"] == 2 and m["num_pred"]["car"] == 3
@@ -100,7 +102,7 @@ def test_greedy_matching_takes_closest_free_gt():
 
 def test_identical_predictions_score_one():
     boxes = {}
-    for k, name in enumerate(DETECTION_NAMES):
+    for k, name in enumerate(CLASSES):
         t = f"s{k}"
         boxes[t] = [box(t, 5 + j, 3 * j, name=name, yaw=0.3 * j, vel=(j, -j)) for j in range(3)]
     gt = make_gt(boxes)
@@ -109,7 +111,7 @@ def test_identical_predictions_score_one():
     m = evaluate_nuscenes(gt, pred)
     assert m["mAP"] == pytest.approx(1.0)
     assert m["NDS"] == pytest.approx(1.0)
-    for name in DETECTION_NAMES:
+    for name in CLASSES:
         assert all(v == pytest.approx(1.0) for v in m["ap"][name].values())
         for metric, err in m["per_class_tp"][name].items():
             undefined = (name == "traffic_cone" and metric in ("orient_err", "vel_err", "attr_err")) or (
@@ -217,7 +219,8 @@ def _valid():
 
 @pytest.mark.parametrize("mutate, match", [
     (lambda p: p["results"].update(x=[]), r"sample 'x' is not in the ground truth"),
-    (lambda p: p["results"]["s"][0].update(detection_name="lorry"), r"sample 's', box 0, field 'detection_name'.*lorry"),
+    (lambda p: p["results"]["s"][0].update(detection_name="lorry"),
+     r"sample 's', box 0, field 'detection_name'.*lorry"),
     (lambda p: p["results"]["s"][0].update(rotation=[1.0, 0.0, 0.0, 0.1]), r"box 0, field 'rotation'.*unit quaternion"),
     (lambda p: p["results"]["s"][0].update(translation=[1.0, math.nan, 0.0]), r"box 0, field 'translation'.*finite"),
     (lambda p: p["results"]["s"][0].update(velocity=[math.inf, 0.0]), r"box 0, field 'velocity'.*finite"),
@@ -259,12 +262,26 @@ def test_bad_ground_truth_raises():
 
 
 # ------------------------------------------------------------------ metric and CLI
+def _detector_batch():
+    """Two samples, one GT box each, a detector's lidar-frame predictions of them and the batch they came in.
+
+    Lidar = ego = global (identity poses, as tensors like a collated batch), so a lidar box at (5, 5, 1)
+    with ``(dx, dy, dz) = (4, 2, 1.5)`` is the global box ``box(token, 5, 5)`` (size w, l, h = 2, 4, 1.5).
+    """
+    gt = [[box("a", 5, 5)], [box("b", 5, 5, name="pedestrian")]]
+    eye = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
+    batch = {"sample_token": ["a", "b"], "ego_translation": np.zeros((2, 3)), "gt_nusc_boxes": gt,
+             "lidar2ego": eye, "ego2global": eye}
+    lidar_box = torch.tensor([[5.0, 5.0, 1.0, 4.0, 2.0, 1.5, 0.0, 0.0, 0.0]])
+    preds = [{"boxes_3d": lidar_box, "scores_3d": torch.tensor([0.9]), "labels_3d": torch.tensor([c])}
+             for c in (CLASSES.index("car"), CLASSES.index("pedestrian"))]
+    return batch, preds, gt
+
+
 def test_metric_class_flat_output():
     metric = METRICS.build({"type": "NuScenesMetric", "prefix": "val/"})
     assert isinstance(metric, NuScenesMetric)
-    gt = [[box("a", 5, 5)], [box("b", 5, 5, name="pedestrian")]]
-    preds = [[box("a", 5, 5, score=0.9)], [box("b", 5, 5, name="pedestrian", score=0.9)]]
-    batch = {"sample_token": ["a", "b"], "ego_translation": np.zeros((2, 3)), "gt_nusc_boxes": gt}
+    batch, preds, gt = _detector_batch()
     metric.process(batch, preds)
     metric.process({k: v[:1] for k, v in batch.items()}, preds[:1])  # a DDP-padding repeat, counted once
     out = metric.evaluate()
@@ -273,8 +290,52 @@ def test_metric_class_flat_output():
     assert out["val/pedestrian_trans_err"] == pytest.approx(0.0)
     assert "val/traffic_cone_orient_err" not in out
     assert {"val/NDS", "val/mATE", "val/mASE", "val/mAOE", "val/mAVE", "val/mAAE"} <= set(out)
-    direct = evaluate_nuscenes(make_gt({"a": gt[0], "b": gt[1]}), make_pred({"a": preds[0], "b": preds[1]}))
+    # the metric's submission boxes are the structures' conversion of the lidar-frame boxes
+    subs = [lidar_boxes_to_nusc(p["boxes_3d"], p["scores_3d"], p["labels_3d"], t, np.eye(4), np.eye(4))
+            for p, t in zip(preds, "ab")]
+    assert submission_boxes(batch, preds) == subs
+    np.testing.assert_allclose(subs[0][0]["translation"], gt[0][0]["translation"])
+    np.testing.assert_allclose(subs[0][0]["size"], gt[0][0]["size"])
+    direct = evaluate_nuscenes(make_gt({"a": gt[0], "b": gt[1]}), make_pred({"a": subs[0], "b": subs[1]}))
     assert flatten_nuscenes_metrics(direct)["NDS"] == pytest.approx(out["val/NDS"])
+
+
+def test_metric_labels_index_its_classes_and_writes_the_submission(tmp_path):
+    batch, preds, gt = _detector_batch()
+    reordered = ("pedestrian",) + tuple(c for c in CLASSES if c != "pedestrian")  # a config's own class order
+    preds = [{**p, "labels_3d": torch.tensor([reordered.index(CLASSES[int(p["labels_3d"][0])])])} for p in preds]
+    metric = NuScenesMetric(classes=reordered)
+    metric.process(batch, preds)
+    metric.process({k: v[1:] for k, v in batch.items()}, preds[1:])  # a repeat: written once
+    assert metric.evaluate()["car_AP_2.0"] == pytest.approx(1.0)
+    note = metric.format_results(metric.results, tmp_path / "results.json")
+    sub = json.loads((tmp_path / "results_nusc.json").read_text())
+    assert "2 samples" in note and set(sub) == {"meta", "results"} and list(sub["results"]) == ["a", "b"]
+    assert [b["detection_name"] for b in sub["results"]["b"]] == ["pedestrian"]
+    assert evaluate_nuscenes(make_gt({"a": gt[0], "b": gt[1]}), sub)["mean_dist_aps"]["pedestrian"] == pytest.approx(1)
+
+
+def test_format_only_writes_the_submission_of_an_unlabelled_split(tmp_path):
+    batch, preds, gt = _detector_batch()
+    unlabelled = {k: v for k, v in batch.items() if k != "gt_nusc_boxes"}
+    with pytest.raises(DataError, match="no 'gt_nusc_boxes'.*format_only=True"):
+        NuScenesMetric().process(unlabelled, preds)
+    metric = NuScenesMetric(format_only=True)
+    metric.process(unlabelled, preds)
+    assert metric.evaluate() == {}
+    metric.format_results(metric.results, tmp_path / "results.json")
+    sub = json.loads((tmp_path / "results_nusc.json").read_text())
+    assert sub["results"] == {"a": submission_boxes(batch, preds)[0], "b": submission_boxes(batch, preds)[1]}
+    assert evaluate_nuscenes(make_gt({"a": gt[0], "b": gt[1]}), sub)["mean_dist_aps"]["car"] == pytest.approx(1)
+
+
+def test_metric_needs_poses_and_detector_boxes():
+    batch, preds, _ = _detector_batch()
+    metric = NuScenesMetric()
+    with pytest.raises(DataError, match="'lidar2ego'"):
+        metric.process({k: v for k, v in batch.items() if k != "lidar2ego"}, preds)
+    with pytest.raises(DataError, match=r"prediction 1 \(sample b\) needs \['boxes_3d'"):
+        metric.process(batch, [preds[0], {"masks_bev": torch.zeros(1)}])
 
 
 def test_cli_writes_metrics(tmp_path, capsys):
@@ -317,7 +378,7 @@ def random_box_sets(seed: int, n_samples: int = 30, noise: float = 1.2):
         ego[t] = e.tolist()
         g_list, p_list = [], []
         for _ in range(int(rng.integers(0, 25))):
-            name = str(rng.choice(DETECTION_NAMES))
+            name = str(rng.choice(CLASSES))
             q = rng.normal(size=4) * [1, 0.05, 0.05, 1]
             b = {"sample_token": t, "translation": (e + [*rng.uniform(-60, 60, 2), rng.normal()]).tolist(),
                  "size": rng.uniform(0.3, 5, 3).tolist(), "rotation": (q / np.linalg.norm(q)).tolist(),
@@ -333,14 +394,14 @@ def random_box_sets(seed: int, n_samples: int = 30, noise: float = 1.2):
                     "size": (np.asarray(b["size"]) * rng.uniform(0.7, 1.3, 3)).tolist(),
                     "rotation": (q2 / np.linalg.norm(q2)).tolist(),
                     "velocity": rng.normal(0, 3, 2).tolist(),
-                    "detection_name": name if rng.random() > 0.1 else str(rng.choice(DETECTION_NAMES)),
+                    "detection_name": name if rng.random() > 0.1 else str(rng.choice(CLASSES)),
                     "detection_score": float(np.round(rng.random(), 1)),  # many ties
                     "attribute_name": str(rng.choice(attrs))})
         for _ in range(int(rng.integers(0, 10))):  # false positives
             q = rng.normal(size=4)
             p_list.append({"sample_token": t, "translation": (e + rng.uniform(-55, 55, 3)).tolist(),
                            "size": rng.uniform(0.3, 5, 3).tolist(), "rotation": (q / np.linalg.norm(q)).tolist(),
-                           "velocity": rng.normal(0, 3, 2).tolist(), "detection_name": str(rng.choice(DETECTION_NAMES)),
+                           "velocity": rng.normal(0, 3, 2).tolist(), "detection_name": str(rng.choice(CLASSES)),
                            "detection_score": float(rng.random()), "attribute_name": str(rng.choice(attrs))})
         gt[t], pred[t] = g_list, p_list
     return ({"samples": {t: {"ego_translation": ego[t]} for t in gt}, "results": gt},
@@ -382,7 +443,7 @@ def devkit_metrics(gt: dict, pred: dict) -> dict:
 def max_abs_difference(ours: dict, theirs: dict) -> float:
     pairs = [(ours["mAP"], theirs["mean_ap"]), (ours["NDS"], theirs["nd_score"])]
     pairs += [(ours["tp_errors"][m], theirs["tp_errors"][m]) for m in theirs["tp_errors"]]
-    for name in DETECTION_NAMES:
+    for name in CLASSES:
         pairs += [(ours["ap"][name][str(th)], ap) for th, ap in theirs["label_aps"][name].items()]
         pairs += [(ours["per_class_tp"][name][m], v) for m, v in theirs["label_tp_errors"][name].items()]
     diff = 0.0

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import nsmae.models  # noqa: F401  (registers every part)
+from nsmae.apis import config_context
 from nsmae.config import Config
 from nsmae.errors import BuildError, ConfigError
 from nsmae.models.embedding import EmbeddingNetwork
@@ -57,8 +58,10 @@ def _parts(cfg, *names, **changes) -> dict:
 
 
 def _build(cfg_dict) -> EmbeddingNetwork:
+    """Built as a detector builds its embedding: with the tiny config's geometry handed down."""
     torch.manual_seed(0)
-    return MODELS.build(cfg_dict).eval()  # eval: BatchNorm uses its running statistics, samples are independent
+    model = MODELS.build(cfg_dict, context=config_context(Config.fromfile(str(TINY))))
+    return model.eval()  # eval: BatchNorm uses its running statistics, samples are independent
 
 
 @pytest.fixture(scope="module")
@@ -75,12 +78,13 @@ def batch(tiny):
         c2l[:, n, :3, 3] = torch.tensor([0.0, 0.0, 1.5])
     aug = torch.eye(4).repeat(B, N, 1, 1)
     aug[..., 0, 3] = 0.5  # a small pixel shift: the image augmentation matrix is read
-    lo, hi = torch.tensor(tiny.point_cloud_range[:3]), torch.tensor(tiny.point_cloud_range[3:])
+    pcr, voxel_size = tiny.geometry.point_cloud_range, tiny.geometry.voxel_size
+    lo, hi = torch.tensor(pcr[:3]), torch.tensor(pcr[3:])
     points, voxels, coords, counts = [], [], [], []
     for b in range(B):
         xyz = lo + (hi - lo) * torch.rand(800, 3, generator=g)
         pts = torch.cat([xyz, torch.rand(800, 1, generator=g)], 1)  # (P, 4) x, y, z, intensity
-        v, c, m = voxelize(pts, tiny.voxel_size, tiny.point_cloud_range, 10)
+        v, c, m = voxelize(pts, voxel_size, pcr, 10)
         points.append(pts)
         voxels.append(v)
         coords.append(torch.cat([torch.full((len(c), 1), b), c], 1))  # (V_b, 4) b, z, y, x
@@ -179,7 +183,8 @@ def test_camera_lidar_with_fuser_and_without(tiny, batch, fused):
     x = torch.cat([out["e_img_bev"], out["e_lidar_bev"]], 1).double()  # (B, 32 + 64, Y, X), camera first
     conv = torch.nn.functional.conv2d(x, f.conv.weight.double(), padding=1)
     mean, var = f.bn.running_mean.double()[:, None, None], f.bn.running_var.double()[:, None, None]
-    ref = (conv - mean) / (var + f.bn.eps).sqrt() * f.bn.weight.double()[:, None, None] + f.bn.bias.double()[:, None, None]
+    weight, bias = f.bn.weight.double()[:, None, None], f.bn.bias.double()[:, None, None]
+    ref = (conv - mean) / (var + f.bn.eps).sqrt() * weight + bias
     ref = ref.clamp(min=0)
     assert torch.allclose(out["bev"].double(), ref, atol=1e-4)
 
@@ -275,7 +280,8 @@ def test_custom_encoder_through_custom_imports_composes(tiny, batch, tmp_path):
 
 def test_bev_grid_mismatch_names_both_shapes(tiny):
     vt = copy.deepcopy(tiny.model.embedding.view_transform)
-    vt["xbound"] = [-32.0, 32.0, 4.0]  # 16 cells along x, the lidar grid has 32
+    # its own geometry of 0.5 m voxels along x: 4 m cells at bev_stride 8, 16 along x; the lidar grid has 32
+    vt["geometry"] = dict(tiny.geometry, voxel_size=[0.5, 0.25, 0.2])
     # Caught when the model is built, before any data is loaded...
     with pytest.raises(BuildError, match=r"camera BEV map is \(32, 16\) \(Y, X\) but the lidar BEV map is \(32, 32\)"):
         _build(_parts(tiny, *ALL_PARTS[:-1], view_transform=vt))
@@ -320,7 +326,8 @@ def _sparse_encoder() -> int:
 def test_paper_config_builds_with_matching_180x180_grids():
     cfg = Config.fromfile(str(PAPER))
     assert cfg.model.type == "BEVFusion" and cfg.model.embedding == cfg.embedding
-    model = MODELS.build(cfg.model.embedding)
+    model = MODELS.build(cfg.model.embedding, context=config_context(cfg))
+    assert model.view_transform.xbound == [-54.0, 54.0, 0.3]  # the geometry's 0.075 m voxels at 8 / 2 per cell
     assert model.view_transform.bev_size == (180, 180)  # 0.3 m cells over 108 m, downsampled by 2
     assert tuple(model.pts_middle_encoder.output_shape) == (2, 180, 180)  # 1440 / 8, z 41 -> 2
     assert model.view_transform.D == 118 and model.view_transform.feature_size == (32, 88)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.ops.bev_pool import bev_cell_index, bev_pool, grid_cells
 
 
@@ -84,22 +84,24 @@ def test_grid_cells_of_the_bevfusion_grid():
     assert grid_cells([-20.4, 20.4, 0.1]) == 408  # 40.8 / 0.1 is 407.99999999999994: rounded, not truncated
     assert grid_cells([-10, 10, 20]) == 1
     assert grid_cells([1, 60, 0.5]) == 118
-    with pytest.raises(ConfigError, match=r"xbound = \[0, 1, 0.3\].*not a whole number"):
+    with pytest.raises(ConfigError, match=r"xbound = \[0, 1, 0.3\].*3.33333 cells of 0.3, not a whole number; "
+                                          r"use a max of 0.9 or 1.2"):
         grid_cells([0, 1, 0.3], "xbound")
-    with pytest.raises(ConfigError, match=r"need max > min and step > 0"):
+    with pytest.raises(ConfigError, match=r"need finite min < max and step > 0"):
         grid_cells([1, 0, 0.5], "ybound")
     with pytest.raises(ConfigError, match=r"must be \[min, max, step\]"):
         grid_cells([0, 1], "zbound")
 
 
 def test_input_errors():
-    with pytest.raises(DataError, match=r"index shape \(3,\) must equal the leading shape of feats \(4,\)"):
+    with pytest.raises(ValueError, match=r"index shape \(3,\) must equal the leading shape of feats \(4,\)") as err:
         bev_pool(torch.zeros(4, 2), torch.zeros(3, dtype=torch.long), 5)
-    with pytest.raises(DataError, match=r"index must be an int64"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(TypeError, match=r"index must be an int64"):
         bev_pool(torch.zeros(4, 2), torch.zeros(4), 5)
-    with pytest.raises(DataError, match=r"num_cells must be a positive int"):
+    with pytest.raises(ValueError, match=r"num_cells must be a positive int"):
         bev_pool(torch.zeros(4, 2), torch.zeros(4, dtype=torch.long), 0)
-    with pytest.raises(DataError, match=r"points must be a \(B, \.\.\., 3\) tensor, got \(4, 2\)"):
+    with pytest.raises(ValueError, match=r"points must be a \(B, \.\.\., 3\) tensor, got \(4, 2\)"):
         bev_cell_index(torch.zeros(4, 2), [0, 1, 1], [0, 1, 1], [0, 1, 1])
-    with pytest.raises(DataError, match=r"must be floating point"):
+    with pytest.raises(TypeError, match=r"must be floating point"):
         bev_cell_index(torch.zeros(1, 4, 3, dtype=torch.long), [0, 1, 1], [0, 1, 1], [0, 1, 1])

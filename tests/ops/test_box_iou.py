@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import NsmaeError
 from nsmae.ops import box_iou as box_iou_module
 from nsmae.ops import box_iou_3d, box_iou_rotated_bev, box_overlap_bev
 
@@ -96,17 +96,18 @@ def test_column_layouts_agree():
 
 
 def test_bad_inputs_raise_data_error():
-    with pytest.raises(DataError, match="5 columns"):
+    with pytest.raises(ValueError, match="5 columns") as err:
         box_iou_rotated_bev(torch.zeros(2, 6), torch.zeros(2, 6))
-    with pytest.raises(DataError, match="at least 7"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match="at least 7"):
         box_iou_3d(torch.zeros(2, 5), torch.zeros(2, 5))
-    with pytest.raises(DataError, match="aligned"):
+    with pytest.raises(ValueError, match="aligned"):
         box_iou_3d(torch.zeros(2, 7), torch.zeros(3, 7), aligned=True)
-    with pytest.raises(DataError, match="dtype"):
+    with pytest.raises(ValueError, match="dtype"):
         box_iou_3d(torch.zeros(2, 7), torch.zeros(2, 7, dtype=torch.float64))
-    with pytest.raises(DataError, match="float32 or float64"):
+    with pytest.raises(TypeError, match="float32 or float64"):
         box_iou_3d(torch.zeros(2, 7, dtype=torch.int64), torch.zeros(2, 7, dtype=torch.int64))
-    with pytest.raises(DataError, match="mode"):
+    with pytest.raises(ValueError, match="mode"):
         box_overlap_bev(torch.zeros(2, 5), torch.zeros(2, 5), mode="giou")
 
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import NsmaeError
 from nsmae.ops.box_iou import box_iou_rotated_bev
 from nsmae.ops.nms import batched_nms_rotated_bev, circle_nms, nms_rotated_bev
 
@@ -91,7 +91,8 @@ def test_empty_input():
     out = nms_rotated_bev(torch.zeros(0, 7), torch.zeros(0), 0.5)
     assert out.dtype == torch.long and out.numel() == 0
     assert circle_nms(torch.zeros(0, 2), torch.zeros(0), 1.0).numel() == 0
-    assert batched_nms_rotated_bev(torch.zeros(0, 7), torch.zeros(0), torch.zeros(0, dtype=torch.long), 0.5).numel() == 0
+    empty = batched_nms_rotated_bev(torch.zeros(0, 7), torch.zeros(0), torch.zeros(0, dtype=torch.long), 0.5)
+    assert empty.numel() == 0
 
 
 def test_circle_nms_hand_worked_and_boundary():
@@ -113,13 +114,14 @@ def test_batched_nms_keeps_overlapping_boxes_of_other_labels():
 
 
 def test_bad_inputs_raise():
-    with pytest.raises(DataError, match="scores must have shape"):
+    with pytest.raises(ValueError, match="scores must have shape") as err:
         nms_rotated_bev(torch.zeros(3, 7), torch.zeros(2), 0.5)
-    with pytest.raises(DataError, match="5 columns"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match="5 columns"):
         nms_rotated_bev(torch.zeros(3, 6), torch.zeros(3), 0.5)
-    with pytest.raises(DataError, match="max_out"):
+    with pytest.raises(ValueError, match="max_out"):
         circle_nms(torch.zeros(3, 2), torch.zeros(3), 1.0, max_out=-1)
-    with pytest.raises(DataError, match="labels must be an integer"):
+    with pytest.raises(TypeError, match="labels must be an integer"):
         batched_nms_rotated_bev(torch.zeros(3, 7), torch.zeros(3), torch.zeros(3), 0.5)
 
 

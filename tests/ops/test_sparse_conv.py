@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.ops.sparse import (
     SparseConv3d,
     SparseInverseConv3d,
@@ -246,15 +246,16 @@ def test_constructor_and_input_errors():
         SparseConv3d(2, 2, 3, stride=0)
     sites = torch.tensor([[0, 0, 0, 0], [0, 1, 2, 3], [0, 1, 2, 3]])
     x = SparseTensor(torch.zeros(3, 2), sites, (2, 3, 4), 1)
-    with pytest.raises(DataError, match=r"site \(b, z, y, x\) = \(0, 1, 2, 3\) appears more than once"):
+    with pytest.raises(ValueError, match=r"site \(b, z, y, x\) = \(0, 1, 2, 3\) appears more than once") as err:
         SubMConv3d(2, 2, 3)(x)
-    with pytest.raises(DataError, match="expected 4 input channels"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match="expected 4 input channels"):
         SubMConv3d(4, 2, 3)(x)
-    with pytest.raises(DataError, match="features has 2 rows but indices has 3"):
+    with pytest.raises(ValueError, match="features has 2 rows but indices has 3"):
         SparseTensor(torch.zeros(2, 2), sites, (2, 3, 4), 1)
-    with pytest.raises(DataError, match=r"indices must be a \(V, 4\)"):
+    with pytest.raises(ValueError, match=r"indices must be a \(V, 4\)"):
         SparseTensor(torch.zeros(3, 2), sites[:, :3], (2, 3, 4), 1)
-    with pytest.raises(DataError, match="x coordinates span"):
+    with pytest.raises(ValueError, match="x coordinates span"):
         SparseTensor(torch.zeros(3, 2), sites, (2, 3, 3), 1).check_bounds()
 
 

@@ -7,12 +7,12 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import NsmaeError
 from nsmae.ops.volume_rendering import render_rays
 
 
 def _reference(sigma, values, deltas, near=0.0, t=None, background=None):
-    """SPEC section 3 for (R, S) rays, one sample at a time in float64 (Python loop over samples)."""
+    """docs/method.md "Volume rendering" for (R, S) rays, one sample at a time in float64 (Python loop over samples)."""
     sigma, deltas = sigma.double(), deltas.double().broadcast_to(sigma.shape)
     num_rays, num_samples = sigma.shape
     trans = torch.ones(num_rays, dtype=torch.float64)
@@ -199,17 +199,18 @@ def test_extremes_give_no_nan_or_inf():
 
 def test_errors_name_the_bad_argument():
     sigma = torch.rand(4, 8)
-    with pytest.raises(DataError, match=r"values must have shape sigma.shape \+ \(C,\)"):
+    with pytest.raises(ValueError, match=r"values must have shape sigma.shape \+ \(C,\)") as err:
         render_rays(sigma, torch.rand(4, 7, 3), 0.5)
-    with pytest.raises(DataError, match="deltas of shape"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match="deltas of shape"):
         render_rays(sigma, None, torch.rand(3, 8))
-    with pytest.raises(DataError, match="must have S=8 samples"):
+    with pytest.raises(ValueError, match="must have S=8 samples"):
         render_rays(sigma, None, torch.rand(1))
-    with pytest.raises(DataError, match="background must be None, 'far' or a tensor"):
+    with pytest.raises(ValueError, match="background must be None, 'far' or a tensor"):
         render_rays(sigma, None, 0.5, background="white")
-    with pytest.raises(DataError, match="needs values to render"):
+    with pytest.raises(ValueError, match="needs values to render"):
         render_rays(sigma, None, 0.5, background=torch.ones(3))
-    with pytest.raises(DataError, match="floating tensor"):
+    with pytest.raises(TypeError, match="floating tensor"):
         render_rays(torch.ones(4, 8, dtype=torch.long), None, 0.5)
 
 

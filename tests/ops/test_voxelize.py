@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.ops.voxelize import voxel_grid_shape, voxel_mean, voxelize
 
 
@@ -108,11 +108,14 @@ def test_float64_points_and_determinism():
 
 
 def test_bad_arguments():
-    with pytest.raises(DataError, match=r"\(P, F >= 3\)"):
+    with pytest.raises(ValueError, match=r"\(P, F >= 3\)") as err:
         voxelize(torch.zeros(5, 2), [1, 1, 1], [0, 0, 0, 1, 1, 1], 2)
-    with pytest.raises(DataError, match="float tensor"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(TypeError, match="float tensor"):
         voxelize(torch.zeros(5, 3, dtype=torch.long), [1, 1, 1], [0, 0, 0, 1, 1, 1], 2)
-    with pytest.raises(ConfigError, match="max > min"):
+    with pytest.raises(ConfigError, match="min < max"):
         voxelize(torch.zeros(5, 3), [1, 1, 1], [0, 0, 0, -1, 1, 1], 2)
+    with pytest.raises(ConfigError, match=r"along y .* 2.5 cells of 0.4, not a whole number; use a max of 0.8 or 1.2"):
+        voxelize(torch.zeros(5, 3), [1, 0.4, 1], [0, 0, 0, 1, 1, 1], 2)  # no longer rounded to 2 or 3 rows
     with pytest.raises(ConfigError, match="max_points_per_voxel"):
         voxelize(torch.zeros(5, 3), [1, 1, 1], [0, 0, 0, 1, 1, 1], 0)

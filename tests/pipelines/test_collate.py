@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from nsmae.datasets.collate import multimodal_collate
 from nsmae.errors import DataError
-from nsmae.pipelines import Voxelize, multimodal_collate
+from nsmae.pipelines import Voxelize
 from nsmae.registry import FUNCTIONS
 
 
@@ -23,7 +24,7 @@ def _item(i, n_pts, with_map=True):
           "img_norm_mean": np.zeros(3, np.float32), "num_nonfinite_points": i}
     if with_map:
         it["gt_masks_bev"] = np.full((6, 5, 5), 1, np.uint8)
-    return Voxelize([-4, -4, -4, 4, 4, 4], [1.0, 1.0, 1.0], 3)(it)
+    return Voxelize(dict(point_cloud_range=[-4, -4, -4, 4, 4, 4], voxel_size=[1.0, 1.0, 1.0]), 3)(it)
 
 
 def test_layouts_and_voxel_batch_index():

@@ -10,7 +10,7 @@ import pytest
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.pipelines import LoadMapMasks, LoadMultiViewImages, LoadPoints, MakeDepthTargets, Voxelize
-from nsmae.structures import MAP_LAYERS
+from nsmae.structures import MAP_LAYERS, Geometry
 
 
 def _rz(yaw, t):
@@ -93,11 +93,11 @@ def test_empty_cloud_gives_empty_outputs(tmp_path):
     res.update(img_shape=np.array([[32, 64]]), lidar2img=np.eye(4)[None].astype(np.float32))
     out = LoadPoints(use_dims=4)(res)
     assert out["points"].shape == (0, 5) and out["num_nonfinite_points"] == 0
-    pcr = [-10, -10, -3, 10, 10, 3]
-    out = MakeDepthTargets(downsample=4, point_cloud_range=pcr, voxel_size=[1, 1, 1])(out)
+    geometry = Geometry([-10, -10, -3, 10, 10, 3], [1, 1, 1])
+    out = MakeDepthTargets(downsample=4, geometry=geometry)(out)
     assert out["depth_per_target"].shape == (1, 8, 16) and not out["depth_per_valid"].any()
     assert out["depth_bev_target"].shape == (20, 20) and not out["depth_bev_valid"].any()
-    out = Voxelize(pcr, [1, 1, 1], 4)(out)
+    out = Voxelize(geometry, 4)(out)
     assert out["voxels"].shape == (0, 4, 5) and out["voxel_coords"].shape == (0, 3)
 
 
@@ -154,30 +154,35 @@ def test_map_masks(tmp_path):
     masks = np.zeros((6, 8, 8), np.uint8)
     masks[0, 2, 5] = 1  # cell centre x = -4 + 5.5 = 1.5, y = -4 + 2.5 = -1.5
     masks[3, :, 0] = 1
-    out = LoadMapMasks()(_map_results(tmp_path, masks))
+    with pytest.raises(ConfigError, match=r"LoadMapMasks \(set geometry=None in the step to keep the file's grid\)"):
+        LoadMapMasks()  # nothing handed down and nothing set
+    out = LoadMapMasks(geometry=None)(_map_results(tmp_path, masks))
     np.testing.assert_array_equal(out["gt_masks_bev"], masks)
     assert out["map_bev_range"].tolist() == [-4.0, -4.0, 4.0, 4.0]
-    # onto a finer grid, two layers in another order
-    out = LoadMapMasks(bev_range=[-2.0, -2.0, 2.0, 2.0], resolution=0.5, layers=["stop_line", "drivable_area"])(
-        _map_results(tmp_path, masks))
+    # onto a finer grid (the geometry's map grid), two layers in another order
+    geometry = Geometry([-10, -10, -3, 10, 10, 3], [1, 1, 1], map_range=[-2.0, -2.0, 2.0, 2.0], map_resolution=0.5)
+    out = LoadMapMasks(geometry=geometry, layers=["stop_line", "drivable_area"])(_map_results(tmp_path, masks))
+    assert out["map_bev_range"].tolist() == [-2.0, -2.0, 2.0, 2.0] and out["map_resolution"] == 0.5
     g = out["gt_masks_bev"]
     assert g.shape == (2, 8, 8)
     assert g[1].sum() == 4 and g[1, 0:2, 6:8].all()  # the cell [1, 2) x [-2, -1) = rows 0-1, columns 6-7
     assert not g[0].any()  # x = -4..-3 is outside the new grid
     # absent map: the target is absent, not an empty mask
-    assert "gt_masks_bev" not in LoadMapMasks()({"sample_idx": 0, "sample_token": "t"})
+    assert "gt_masks_bev" not in LoadMapMasks(geometry=None)({"sample_idx": 0, "sample_token": "t"})
 
 
 def test_map_errors(tmp_path):
     with pytest.raises(DataError, match=r"sample 'tok1' .*holds masks of shape \(6, 8, 7\), expected \(6, 8, 8\)"):
-        LoadMapMasks()(_map_results(tmp_path, np.zeros((6, 8, 7), np.uint8)))
+        LoadMapMasks(geometry=None)(_map_results(tmp_path, np.zeros((6, 8, 7), np.uint8)))
     np.savez(tmp_path / "obj.npz", masks=np.array([{"a": 1}], dtype=object))
     res = _map_results(tmp_path, np.zeros((6, 8, 8), np.uint8))
     res["map_path"] = str(tmp_path / "obj.npz")
     with pytest.raises(DataError, match=r"obj\.npz cannot be read: .*allow_pickle"):
-        LoadMapMasks()(res)
+        LoadMapMasks(geometry=None)(res)
     res["map_path"] = str(tmp_path / "absent.npz")
     with pytest.raises(DataError, match=r"map file .*absent\.npz does not exist"):
-        LoadMapMasks()(res)
-    with pytest.raises(ConfigError, match="give both bev_range and resolution"):
-        LoadMapMasks(bev_range=[-1, -1, 1, 1])
+        LoadMapMasks(geometry=None)(res)
+    with pytest.raises(ConfigError, match=r"map_range along y at map_resolution 0.5: \[-1, 1.2\) is 4.4 cells of 0.5, "
+                                          r"not a whole number; use a max of 1 or 1.5"):
+        LoadMapMasks(geometry=dict(point_cloud_range=[-10, -10, -3, 10, 10, 3], voxel_size=[1, 1, 1],
+                                   map_range=[-1, -1, 1, 1.2]))

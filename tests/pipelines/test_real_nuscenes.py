@@ -27,10 +27,10 @@ def item(tmp_path_factory):
     info = tmp_path_factory.mktemp("nusc") / "infos_val.json"
     write_infos(info, convert_mmdet3d_info_json(SRC))
     pipeline = [dict(type="LoadPoints", use_dims=5, time_lag=False), dict(type="LoadMultiViewImages"),
-                dict(type="MakeDepthTargets", downsample=1, min_depth=1.0)]
+                dict(type="MakeDepthTargets", downsample=1, min_depth=1.0, geometry=None)]
     ds = MultiModalDataset(DATA, info, pipeline=pipeline, test_mode=True)
-    coarse = MultiModalDataset(DATA, info, pipeline=pipeline[:2] + [dict(type="MakeDepthTargets", downsample=8,
-                                                                            min_depth=1.0)], test_mode=True)
+    coarse_targets = dict(type="MakeDepthTargets", downsample=8, min_depth=1.0, geometry=None)
+    coarse = MultiModalDataset(DATA, info, pipeline=pipeline[:2] + [coarse_targets], test_mode=True)
     return ds[0], coarse[0]
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from nsmae.errors import ConfigError
 from nsmae.pipelines import MakeDepthTargets, project_to_images
+from nsmae.structures import Geometry
 
 K4 = np.array([[50.0, 0, 31.5, 0], [0, 50.0, 23.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
 BASE = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0, 0, 0, 1.0]])  # cam2lidar
@@ -57,7 +58,7 @@ def test_perspective_depth_matches_reference(k):
     c, s = math.cos(0.3), math.sin(0.3)
     m = np.array([[c, -s, 0, 1.0], [s, c, 0, -0.5], [0, 0, 1, 0.2], [0, 0, 0, 1]])
     res = _results(pts, a, m)
-    out = MakeDepthTargets(downsample=k, min_depth=0.1)(res)
+    out = MakeDepthTargets(downsample=k, min_depth=0.1, geometry=None)(res)
     ref = reference_depth(pts, res, k, 0.1)
     assert out["depth_per_target"].shape == (1, *ref.shape) and out["depth_per_target"].dtype == np.float32
     np.testing.assert_allclose(out["depth_per_target"][0], ref, rtol=1e-5)
@@ -69,9 +70,9 @@ def test_nearest_point_wins_and_limits():
     # points on the optical axis: pixel (31.5, 23.5) -> cell (floor(24 / 4), floor(32 / 4)) = (6, 8) at k = 4
     pts = np.array([[12.0, 0, 0], [7.0, 0, 0], [30.0, 0, 0], [0.05, 0, 0], [-5.0, 0, 0]], np.float32)
     pts = np.concatenate([pts, np.zeros((5, 2), np.float32)], 1)
-    out = MakeDepthTargets(downsample=4)(_results(pts))
+    out = MakeDepthTargets(downsample=4, geometry=None)(_results(pts))
     assert out["depth_per_valid"].sum() == 1 and out["depth_per_target"][0, 6, 8] == pytest.approx(7.0)
-    far = MakeDepthTargets(downsample=4, min_depth=8.0, max_depth=20.0)(_results(pts))
+    far = MakeDepthTargets(downsample=4, min_depth=8.0, max_depth=20.0, geometry=None)(_results(pts))
     assert far["depth_per_target"][0, 6, 8] == pytest.approx(12.0)
 
 
@@ -84,7 +85,8 @@ def test_bev_depth_hand_worked():
         [3.5, 3.5, -2.0, 0, 0],  # the bottom layer: depth 3.5
         [3.5, 0.5, 2.0, 0, 0],  # z == z_max: outside the range
     ], np.float32)
-    m = MakeDepthTargets(point_cloud_range=[0, 0, -2, 4, 4, 2], voxel_size=[1, 1, 0.5])
+    grid = Geometry([0, 0, -2, 4, 4, 2], [1, 1, 0.5])
+    m = MakeDepthTargets(geometry=grid)
     out = m({"points": pts})
     t, v = out["depth_bev_target"], out["depth_bev_valid"]
     assert t.shape == (4, 4) and "depth_per_target" not in out  # no cameras, no perspective target
@@ -92,8 +94,7 @@ def test_bev_depth_hand_worked():
     expected[0, 0], expected[1, 2], expected[3, 3] = 0.0, 1.5, 3.5  # rows along y, columns along x
     np.testing.assert_allclose(t, expected)
     np.testing.assert_array_equal(v, np.isin(np.arange(16).reshape(4, 4), [0, 6, 15]))
-    pooled = MakeDepthTargets(point_cloud_range=[0, 0, -2, 4, 4, 2], voxel_size=[1, 1, 0.5], bev_downsample=2)(
-        {"points": pts})
+    pooled = MakeDepthTargets(geometry=grid, bev_downsample=2)({"points": pts})
     np.testing.assert_allclose(pooled["depth_bev_target"], [[0.0, 1.5], [0.0, 3.5]])
     np.testing.assert_array_equal(pooled["depth_bev_valid"], [[True, True], [False, True]])
 
@@ -101,8 +102,8 @@ def test_bev_depth_hand_worked():
 def test_targets_never_alias_the_points():
     rng = np.random.default_rng(0)
     pts = np.concatenate([rng.uniform([1, -5, -2], [20, 5, 2], (500, 3)), np.zeros((500, 2))], 1).astype(np.float32)
-    out = MakeDepthTargets(downsample=2, point_cloud_range=[0, -5, -2, 20, 5, 2], voxel_size=[0.5, 0.5, 0.5])(
-        _results(pts))
+    geometry = dict(point_cloud_range=[0, -5, -2, 20, 5, 2], voxel_size=[0.5, 0.5, 0.5])
+    out = MakeDepthTargets(downsample=2, geometry=geometry)(_results(pts))
     per, bev = out["depth_per_target"].copy(), out["depth_bev_target"].copy()
     for key in ("depth_per_target", "depth_per_valid", "depth_bev_target", "depth_bev_valid"):
         assert not np.shares_memory(out[key], out["points"]), key
@@ -113,14 +114,22 @@ def test_targets_never_alias_the_points():
 
 def test_keyframe_only():
     pts = np.array([[10.0, 0, 0, 0, 0.0], [5.0, 0, 0, 0, 0.05]], np.float32)  # the sweep point is nearer
-    assert MakeDepthTargets()(_results(pts))["depth_per_target"].max() == pytest.approx(5.0)
-    assert MakeDepthTargets(keyframe_only=True)(_results(pts))["depth_per_target"].max() == pytest.approx(10.0)
+    assert MakeDepthTargets(geometry=None)(_results(pts))["depth_per_target"].max() == pytest.approx(5.0)
+    keyframe = MakeDepthTargets(keyframe_only=True, geometry=None)(_results(pts))
+    assert keyframe["depth_per_target"].max() == pytest.approx(10.0)
 
 
 def test_project_to_images_and_config_errors():
     uvd = project_to_images(np.array([[10.0, 1.0, -0.5]]), (K4 @ np.linalg.inv(BASE))[None])
     np.testing.assert_allclose(uvd[0, 0], [31.5 - 50 * 0.1, 23.5 + 50 * 0.05, 10.0])
     with pytest.raises(ConfigError, match="downsample and bev_downsample must be >= 1"):
-        MakeDepthTargets(downsample=0)
-    with pytest.raises(ConfigError, match="give both point_cloud_range and voxel_size"):
-        MakeDepthTargets(voxel_size=[1, 1, 1])
+        MakeDepthTargets(downsample=0, geometry=None)
+    with pytest.raises(ConfigError, match=r"MakeDepthTargets \(set geometry=None in the step for perspective targets "
+                                          r"only\) needs a geometry"):
+        MakeDepthTargets()  # nothing handed down, nothing set: never a silently missing BEV target
+    with pytest.raises(ConfigError, match=r"MakeDepthTargets.*: geometry takes .* missing \['point_cloud_range'\]"):
+        MakeDepthTargets(geometry=dict(voxel_size=[1, 1, 1]))
+    with pytest.raises(ConfigError, match="a BEV stride of 3 voxels does not divide the 4 x 4"):
+        MakeDepthTargets(geometry=Geometry([0, 0, -2, 4, 4, 2], [1, 1, 0.5]), bev_downsample=3)
+    with pytest.raises(ConfigError, match=r"along x .* \[0, 4\) is 2.66667 cells of 1.5, not a whole number"):
+        MakeDepthTargets(geometry=dict(point_cloud_range=[0, 0, -2, 4, 4, 2], voxel_size=[1.5, 1, 0.5]))

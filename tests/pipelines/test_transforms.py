@@ -22,6 +22,7 @@ from nsmae.pipelines import (
     RandomFlip3D,
 )
 from nsmae.pipelines.transforms_3d import apply_lidar_transform
+from nsmae.structures import Geometry
 
 H, W = 96, 160
 K4 = np.array([[100.0, 0, 79.5, 0], [0, 100.0, 47.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
@@ -64,13 +65,15 @@ def _scene(seed=0):
         v = np.linspace(15, H - 15, 5)
         uu, vv = np.meshgrid(u, v)
         depth = rng.uniform(6, 15, uu.size)
-        cam_pts = np.stack([(uu.ravel() - 79.5) / 100 * depth, (vv.ravel() - 47.5) / 100 * depth, depth, np.ones(uu.size)])
+        cam_pts = np.stack([(uu.ravel() - 79.5) / 100 * depth, (vv.ravel() - 47.5) / 100 * depth, depth,
+                            np.ones(uu.size)])
         pts.append((_cam2lidar(yaw) @ cam_pts).T[:, :3])
     xyz = np.concatenate(pts)
     img = np.zeros((2, H, W, 3), np.float32)
     uvz = _project64(xyz, l2i)
     for n in range(2):
-        ok = (uvz[n, :, 2] > 0) & (uvz[n, :, 0] > 2) & (uvz[n, :, 0] < W - 3) & (uvz[n, :, 1] > 2) & (uvz[n, :, 1] < H - 3)
+        ok = (uvz[n, :, 2] > 0) & (uvz[n, :, 0] > 2) & (uvz[n, :, 0] < W - 3)
+        ok &= (uvz[n, :, 1] > 2) & (uvz[n, :, 1] < H - 3)
         for u, v in np.round(uvz[n, ok, :2]).astype(int):
             img[n, v - 2:v + 3, u - 2:u + 3] = 1.0
     points = np.concatenate([xyz, rng.uniform(0, 1, (len(xyz), 1))], 1).astype(np.float32)
@@ -87,7 +90,8 @@ def _scene(seed=0):
     return {
         "sample_idx": 0, "sample_token": "t0", "img": img, "img_shape": np.array([[H, W], [H, W]]),
         "lidar2img": l2i.astype(np.float32), "cam2lidar": cams.astype(np.float32), "lidar2cam": l2c.astype(np.float32),
-        "img_aug_matrix": np.tile(np.eye(4, dtype=np.float32), (2, 1, 1)), "lidar_aug_matrix": np.eye(4, dtype=np.float32),
+        "img_aug_matrix": np.tile(np.eye(4, dtype=np.float32), (2, 1, 1)),
+        "lidar_aug_matrix": np.eye(4, dtype=np.float32),
         "points": points, "gt_bboxes_3d": boxes, "gt_labels_3d": np.array([0, 8]),
         "gt_names": np.array(["car", "pedestrian"], dtype=object), "gt_masks_bev": masks,
         "map_bev_range": np.array([-10.0, -10.0, 10.0, 10.0]), "map_resolution": 0.25,
@@ -199,17 +203,20 @@ def test_filters_keep_box_keys_in_step():
                                    [-0.5, -0.9, 0, 1, 1, 1, 0, 0, 0]], np.float32),
          "gt_labels_3d": np.array([0, 1, 8]), "gt_names": np.array(["car", "truck", "pedestrian"], dtype=object),
          "gt_num_lidar_pts": np.array([5, 6, 7])}
-    pcr = [-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]
-    r = PointsRangeFilter(pcr)(r)
+    geometry = Geometry([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0], [0.5, 0.5, 0.5])
+    # the dataset hands its geometry to the steps that take one (Compose's context); a step's own wins
+    by_context = Compose([dict(type="PointsRangeFilter")], context={"geometry": geometry})(dict(r))
+    r = PointsRangeFilter(geometry)(r)
     np.testing.assert_array_equal(r["points"], np.float32([[0, 0, 0], [-1, 0, 0], [0.5, 0.99, -1]]))  # max exclusive
-    r = ObjectRangeFilter(pcr)(r)
+    np.testing.assert_array_equal(by_context["points"], r["points"])
+    r = ObjectRangeFilter(geometry.to_dict())(r)
     assert r["gt_labels_3d"].tolist() == [0, 8] and r["gt_num_lidar_pts"].tolist() == [5, 7]
     r = ObjectNameFilter(["pedestrian"])(r)
     assert r["gt_names"].tolist() == ["pedestrian"] and r["gt_bboxes_3d"].shape == (1, 9)
 
 
 def test_augmentation_after_targets_is_refused():
-    s = MakeDepthTargets(point_cloud_range=[-10, -10, -3, 10, 10, 3], voxel_size=[1, 1, 1])(_scene())
+    s = MakeDepthTargets(geometry=Geometry([-10, -10, -3, 10, 10, 3], [1, 1, 1]))(_scene())
     with pytest.raises(ConfigError, match="RandomFlip3D runs after a step that computed"):
         RandomFlip3D()(s)
     with pytest.raises(ConfigError, match="ImageAug3D runs after MakeDepthTargets"):
@@ -225,8 +232,9 @@ def test_map_loading_before_or_after_the_augmentations_agrees(tmp_path):
     masks[5, 22, :] = 1
     np.savez_compressed(tmp_path / "m.npz", masks=masks)
     base = {"sample_idx": 0, "sample_token": "t", "map_path": str(tmp_path / "m.npz"), "map_range": (-10, -10, 10, 10),
-            "map_resolution": 0.5, "points": np.zeros((0, 4), np.float32), "lidar_aug_matrix": np.eye(4, dtype=np.float32)}
-    load = LoadMapMasks()
+            "map_resolution": 0.5, "points": np.zeros((0, 4), np.float32),
+            "lidar_aug_matrix": np.eye(4, dtype=np.float32)}
+    load = LoadMapMasks(geometry=None)
     augs = [GlobalRotScaleTrans(rot_range=(0.7, 0.7), scale_ratio_range=(1.0, 1.0)), RandomFlip3D(1.0, 0.0)]
     first = Compose([load] + augs)(dict(base))
     last = Compose(augs + [load])(dict(base))

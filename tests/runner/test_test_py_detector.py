@@ -1,5 +1,5 @@
-"""test.py on a detector: metrics, the nuScenes submission file the metric CLI accepts, and one PNG per
-sample with the boxes drawn (--show-dir)."""
+"""test.py on a detector: metrics, the nuScenes submission file the metric writes (and its CLI accepts), and
+one PNG per sample with the boxes drawn (--show-dir)."""
 
 import json
 from pathlib import Path
@@ -7,9 +7,9 @@ from pathlib import Path
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_dataset, build_model
 from nsmae.config import Config
 from nsmae.evaluation.nuscenes import evaluate_nuscenes
-from nsmae.registry import DATASETS, MODELS
 from nsmae.runner import Runner
 from nsmae.runner.checkpoint import atomic_torch_save
 
@@ -25,7 +25,7 @@ def test_test_py_writes_submission_and_detection_images(synthetic_root, tmp_path
     cfg.merge_from_dict({"model.heads.object.test_cfg.pre_max_size": 100,
                          "model.heads.object.test_cfg.score_threshold": 0.0})
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model)
+    model = build_model(cfg)
     ckpt = tmp_path / "ckpt.pth"
     atomic_torch_save({"state_dict": model.state_dict()}, ckpt)
     out, show = tmp_path / "results.json", tmp_path / "show"
@@ -33,13 +33,14 @@ def test_test_py_writes_submission_and_detection_images(synthetic_root, tmp_path
     assert {"mAP", "NDS", "car_AP"} <= set(metrics)
     res = json.loads(out.read_text())
     assert res["metrics"] == metrics and len(res["predictions"]) == 2
+    assert all("nusc_boxes" not in p for p in res["predictions"])  # the model's boxes stay in the lidar frame
     sub = json.loads((tmp_path / "results_nusc.json").read_text())
     assert set(sub) == {"meta", "results"} and len(sub["results"]) == 2
     first = next(iter(sub["results"].values()))[0]
     assert set(first) == {"sample_token", "translation", "size", "rotation", "velocity", "detection_name",
                           "detection_score", "attribute_name"}
     # the written submission scores to the same numbers through the metric on the dataset's GT
-    ds = DATASETS.build(cfg.test_dataloader.dataset)
+    ds = build_dataset(cfg, "test")
     gt = {"samples": {}, "results": {}}
     for i in range(len(ds)):
         g = ds.get_nusc_gt(i)

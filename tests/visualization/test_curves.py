@@ -38,7 +38,7 @@ def test_no_logs_is_a_clear_error(tmp_path):
 def test_curve_hook_replots_at_most_once_per_interval_and_always_at_the_end(tmp_path):
     from types import SimpleNamespace
 
-    from nsmae.visualization.curves import LearningCurveHook
+    from nsmae.runner.hooks import LearningCurveHook
 
     _write(tmp_path / "20260101_000000.log.json", [{"mode": "train", "step": 1, "epoch": 1, "loss": 1.0}])
     runner = SimpleNamespace(work_dir=tmp_path, epoch=0)

@@ -14,18 +14,10 @@ import numpy as np
 import pytest
 import torch
 
+from nsmae.apis.inference import collect_render, load_pretrainer, load_sample_batch
 from nsmae.config import Config
 from nsmae.errors import CheckpointError, ConfigError, DataError
-from nsmae.visualization.render import (
-    collect_render,
-    load_pretrainer,
-    load_sample_batch,
-    pick_rays,
-    plot_rays,
-    plot_render_bev,
-    plot_render_cameras,
-    save_figure,
-)
+from nsmae.visualization.render import pick_rays, plot_rays, plot_render_bev, plot_render_cameras, save_figure
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "configs" / "nsmae" / "nsmae_bevfusion-tiny_pretrain_synthetic.py"

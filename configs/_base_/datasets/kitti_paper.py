@@ -3,9 +3,9 @@
 # augmentation. Info files from data_tools/convert_kitti.py (official ImageSets/{train,val}.txt splits):
 #   python data_tools/convert_kitti.py --root data/kitti --out data/kitti/nsmae_infos
 # which writes nsmae_infos/infos_train.json and nsmae_infos/infos_val.json with paths relative to data/kitti.
-# Shared geometry (point_cloud_range, voxel_size, image_size, class_names, out_size_factor) comes from the model
-# base, inherited here: each _base_ file is run on its own, so a dataset base that reads the model's geometry
-# must inherit it (and an experiment config then lists this file in place of the model base).
+# The geometry, image_size, class_names and out_size_factor come from the model base, inherited here: each
+# _base_ file is run on its own, so a dataset base that reads the model's values must inherit it (and an
+# experiment config then lists this file in place of the model base).
 _base_ = ["../models/vff_second_kitti.py"]
 data_root = "data/kitti"
 image_stride = 8  # ResNet-50 C3, the map VoxelImageFusion samples: perspective depth targets at 46 x 154
@@ -20,11 +20,11 @@ _load = [
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
 ]
 _targets = [
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="PointsRangeFilter"),
+    dict(type="ObjectRangeFilter"),
     # NS-MAE's depth targets from the unmasked points (read by the pre-trainer, ignored by the detector)
-    dict(type="MakeDepthTargets", downsample=image_stride, min_depth=1.0, max_depth=point_cloud_range[3],
-         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=out_size_factor),
+    dict(type="MakeDepthTargets", downsample=image_stride, min_depth=1.0, max_depth=geometry["point_cloud_range"][3],
+         bev_downsample=out_size_factor),
 ]
 _normalize = dict(type="NormalizeImages", mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])
 train_pipeline = _load + [
@@ -33,13 +33,11 @@ train_pipeline = _load + [
     # horizontal (y -> -y) only: the camera looks along +x, a vertical flip would put the scene behind it
     dict(type="RandomFlip3D", flip_ratio_bev_horizontal=0.5, flip_ratio_bev_vertical=0.0),
 ] + _targets + [
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=5,
-         max_voxels=16000),
+    dict(type="Voxelize", max_num_points=5, max_voxels=16000),
     _normalize,
 ]
 test_pipeline = _load + [image_aug_test] + _targets + [
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=5,
-         max_voxels=40000),
+    dict(type="Voxelize", max_num_points=5, max_voxels=40000),
     _normalize,
 ]
 train_dataloader = dict(
@@ -47,16 +45,17 @@ train_dataloader = dict(
     num_workers=4,
     collate_fn=dict(type="multimodal_collate"),
     dataset=dict(type="MultiModalDataset", data_root=data_root, ann_file="nsmae_infos/infos_train.json",
-                 pipeline=train_pipeline, test_mode=False, classes=class_names, with_nusc_gt=False),
+                 pipeline=train_pipeline, test_mode=False, with_nusc_gt=False),
 )
 val_dataloader = dict(
     batch_size=1,
     num_workers=4,
     collate_fn=dict(type="multimodal_collate"),
     dataset=dict(type="MultiModalDataset", data_root=data_root, ann_file="nsmae_infos/infos_val.json",
-                 pipeline=test_pipeline, test_mode=True, classes=class_names, with_nusc_gt=False),
+                 pipeline=test_pipeline, test_mode=True, with_nusc_gt=False),
 )
 test_dataloader = val_dataloader
-# AP_R40 of the model's kitti_anno against the dataset's gt_kitti_anno (annos.kitti, DontCare included)
-val_evaluator = dict(type="KittiMetric", classes=class_names)
+# AP_R40 of the model's boxes, as KITTI labels through each frame's calibration, against the dataset's
+# gt_kitti_anno (annos.kitti, DontCare included)
+val_evaluator = dict(type="KittiMetric")
 test_evaluator = val_evaluator

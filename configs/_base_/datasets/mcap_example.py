@@ -8,8 +8,8 @@
 # entry shows a ROS 2 (rosbag2) camera. One MCAP file is one scene; list several in `mcap_files`.
 data_root = "../shared/data/ouster_os1_64_ros1_mcap"
 mcap_files = ["test.mcap"]
-point_cloud_range = [-16.0, -16.0, -3.0, 16.0, 16.0, 5.0]  # indoor scan, max range ~14.7 m
-voxel_size = [0.1, 0.1, 0.2]
+# indoor scan, max range ~14.7 m: 320 x 320 x 40 voxels (the runner hands the geometry to the steps and the model)
+geometry = dict(point_cloud_range=[-16.0, -16.0, -3.0, 16.0, 16.0, 5.0], voxel_size=[0.1, 0.1, 0.2])
 
 mcap_topics = dict(
     # The lidar: a sensor_msgs/PointCloud2 (ROS 1 / ROS 2) or foxglove.PointCloud topic; one sample per message.
@@ -50,16 +50,14 @@ mcap_topics = dict(
 # The pipeline starts after loading: McapDataset gives what LoadPoints / LoadMultiViewImages would produce (see
 # nsmae.datasets.mcap.dataset). A lidar-only dataset has no images: leave ImageAug3D / NormalizeImages out.
 train_pipeline = [
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="PointsRangeFilter"),
     dict(type="GlobalRotScaleTrans", rot_range=[-0.3925, 0.3925], scale_ratio_range=[0.95, 1.05]),
     dict(type="RandomFlip3D"),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=60000),
+    dict(type="Voxelize", max_num_points=10, max_voxels=60000),
 ]
 test_pipeline = [
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=60000),
+    dict(type="PointsRangeFilter"),
+    dict(type="Voxelize", max_num_points=10, max_voxels=60000),
 ]
 train_dataloader = dict(
     batch_size=1,

@@ -14,15 +14,14 @@ _load = [
     dict(type="LoadMultiViewImages"),
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=num_sweeps, time_lag=True, normalize_intensity=True,
          remove_close=1.0),
-    dict(type="LoadMapMasks", bev_range=[-50.0, -50.0, 50.0, 50.0], resolution=0.5),
+    dict(type="LoadMapMasks"),  # the geometry's map grid: [-50, 50] m at 0.5 m
 ]
 _targets = [
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
+    dict(type="PointsRangeFilter"),
+    dict(type="ObjectRangeFilter"),
     dict(type="MakeDepthTargets", downsample=image_stride, min_depth=dbound[0], max_depth=dbound[1],
-         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=bev_stride, keyframe_only=True),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=120000),
+         bev_downsample=bev_stride, keyframe_only=True),
+    dict(type="Voxelize", max_num_points=10, max_voxels=120000),
     dict(type="NormalizeImages", mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225]),
 ]
 train_pipeline = _load + [
@@ -48,4 +47,4 @@ val_dataloader = dict(
 )
 test_dataloader = val_dataloader
 nusc_metric = dict(type="NuScenesMetric")
-map_metric = dict(type="BEVSegMetric", grid_size=[200, 200])
+map_metric = dict(type="BEVSegMetric")

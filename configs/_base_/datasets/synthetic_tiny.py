@@ -1,9 +1,12 @@
 # The embedded procedural driving dataset at CPU size: every camera of the rig at
-# 64 x 176, lidar cropped to 64 m x 64 m, 0.25 x 0.25 x 0.2 m voxels (z as BEVFusion). Shared geometry is set
-# once here and referenced below (and by the model configs that inherit it).
+# 64 x 176, lidar cropped to 64 m x 64 m, 0.25 x 0.25 x 0.2 m voxels (z as BEVFusion). The geometry and the
+# class list are stated once here: the runner hands both to the dataset's pipeline steps, the model's parts and
+# the metrics (docs/conventions.md, "Grids"), so no step or part below restates a grid.
 data_root = "data/synthetic"
-point_cloud_range = [-32.0, -32.0, -3.0, 32.0, 32.0, 5.0]
-voxel_size = [0.25, 0.25, 0.2]
+geometry = dict(point_cloud_range=[-32.0, -32.0, -3.0, 32.0, 32.0, 5.0], voxel_size=[0.25, 0.25, 0.2],
+                map_resolution=0.5)  # 256 x 256 x 40 voxels; map layers on the whole range at 0.5 m
+class_names = ["car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle",
+               "pedestrian", "traffic_cone"]
 image_size = [64, 176]  # (H, W) after ImageAug3D
 render_stride = 4  # perspective targets at image_size / 4
 bev_stride = 8  # BEV cells per voxel: the sparse encoder's output stride
@@ -13,16 +16,13 @@ img_norm = dict(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])
 _load = [
     dict(type="LoadMultiViewImages"),
     dict(type="LoadPoints", use_dims=[0, 1, 2, 3], max_sweeps=0, time_lag=False),
-    dict(type="LoadMapMasks", bev_range=[point_cloud_range[0], point_cloud_range[1], point_cloud_range[3],
-                                         point_cloud_range[4]], resolution=0.5),
+    dict(type="LoadMapMasks"),
 ]
 _targets = [
-    dict(type="PointsRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="ObjectRangeFilter", point_cloud_range=point_cloud_range),
-    dict(type="MakeDepthTargets", downsample=render_stride, min_depth=1.0, max_depth=60.0,
-         point_cloud_range=point_cloud_range, voxel_size=voxel_size, bev_downsample=bev_stride),
-    dict(type="Voxelize", point_cloud_range=point_cloud_range, voxel_size=voxel_size, max_num_points=10,
-         max_voxels=40000),
+    dict(type="PointsRangeFilter"),
+    dict(type="ObjectRangeFilter"),
+    dict(type="MakeDepthTargets", downsample=render_stride, min_depth=1.0, max_depth=60.0, bev_downsample=bev_stride),
+    dict(type="Voxelize", max_num_points=10, max_voxels=40000),
     dict(type="NormalizeImages", **img_norm),
 ]
 train_pipeline = _load + [

@@ -2,16 +2,11 @@
 # camera+lidar Swin-T / 0.075 m config): Swin-T on six 256 x 704 cameras + GeneralizedLSSFPN + LSS
 # (Cam2World) for e_I^PER and e_I^BEV, mean VFE + the SECOND-layout sparse encoder for e_L^BEV, ConvFuser.
 # Only `embedding` is pre-trained by NS-MAE; the decoder and task heads below are initialised by fine-tuning.
-_base_ = ["../nuscenes_paper_geometry.py"]  # point_cloud_range, voxel_size, image_size, dbound, strides
+_base_ = ["../nuscenes_paper_geometry.py"]  # geometry, class_names, image_size, dbound, strides
 
 camera_channels = 80  # C of e_I^PER and of e_I^BEV (one height slice: zbound is a single 20 m cell)
 lidar_channels = 128  # conv_out channels of the sparse encoder
 lidar_bev_channels = lidar_channels * 2  # e_L^BEV: z 41 -> 21 -> 11 -> 5 -> 2 slices folded into channels = 256
-sparse_shape = [  # (Z + 1, Y, X): BEVFusion pads z to 41 so that z ends at 2 slices (41 -> 21 -> 11 -> 5 -> 2)
-    int(round((point_cloud_range[5] - point_cloud_range[2]) / voxel_size[2])) + 1,
-    int(round((point_cloud_range[4] - point_cloud_range[1]) / voxel_size[1])),
-    int(round((point_cloud_range[3] - point_cloud_range[0]) / voxel_size[0])),
-]
 embedding = dict(
     type="EmbeddingNetwork",
     img_backbone=dict(
@@ -31,17 +26,16 @@ embedding = dict(
         out_channels=camera_channels,
         image_size=image_size,
         feature_size=[image_size[0] // image_stride, image_size[1] // image_stride],
-        xbound=[point_cloud_range[0], point_cloud_range[3], voxel_size[0] * bev_stride / lss_downsample],
-        ybound=[point_cloud_range[1], point_cloud_range[4], voxel_size[1] * bev_stride / lss_downsample],
         zbound=[-10.0, 10.0, 20.0],
         dbound=dbound,
+        bev_stride=bev_stride,  # 0.6 m cells (180 x 180), splatted on 0.3 m cells and downsampled
         downsample=lss_downsample,
     ),
     pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=5),  # x, y, z, intensity, time lag
     pts_middle_encoder=dict(
         type="SparseEncoder",
         in_channels=5,
-        sparse_shape=sparse_shape,
+        # the grid is the geometry's sparse_shape (41, 1440, 1440): z padded to 41 so that it ends at 2 slices
         base_channels=16,
         output_channels=lidar_channels,
         encoder_channels=[[16, 16, 32], [32, 32, 64], [64, 64, 128], [128, 128]],
@@ -68,15 +62,11 @@ object_head = dict(
     ffn_channel=256,
     dropout=0.1,
     nms_kernel_size=3,
-    point_cloud_range=point_cloud_range,
-    voxel_size=voxel_size,
     out_size_factor=out_size_factor,
     train_cfg=dict(gaussian_overlap=0.1, min_radius=2,
                    code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2],
                    assigner=dict(cls_cost=0.15, reg_cost=0.25, iou_cost=0.25)),
-    test_cfg=dict(score_threshold=0.0, post_center_range=[-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]),
+    test_cfg=dict(score_threshold=0.0),  # post_center_range: the geometry's range + 8 m (mmdet3d: 61.2)
 )
-map_head = dict(type="BEVSegHead", in_channels=512,
-                input_range=[point_cloud_range[0], point_cloud_range[1], point_cloud_range[3], point_cloud_range[4]],
-                output_range=[-50.0, -50.0, 50.0, 50.0], resolution=0.5, channels=512, num_convs=2, loss="focal")
+map_head = dict(type="BEVSegHead", in_channels=512, channels=512, num_convs=2, loss="focal")  # the geometry's map grid
 model = dict(type="BEVFusion", embedding=embedding, decoder=decoder, heads=dict(object=object_head, map=map_head))

@@ -2,8 +2,8 @@ _base_ = ["../datasets/synthetic_tiny.py"]
 
 # A CPU-sized BEVFusion-like detector: TinyConvEncoder + LSS camera branch, mean VFE +
 # sparse SECOND-layout lidar branch, ConvFuser. Only `embedding` is pre-trained by
-# NS-MAE; the task heads come with the detectors. Grid values come from the dataset
-# base (point_cloud_range, voxel_size, image_size), set once there.
+# NS-MAE; the task heads come with the detectors. The geometry and class list come from the
+# dataset base, set once there and handed to every part that takes them.
 dbound = [1.0, 49.0, 1.0]  # 48 depth bins of 1 m (bin i covers [1 + i, 2 + i) m)
 camera_channels = 32
 embedding = dict(
@@ -16,17 +16,15 @@ embedding = dict(
         out_channels=camera_channels,
         image_size=image_size,
         feature_size=[image_size[0] // 8, image_size[1] // 8],
-        xbound=[point_cloud_range[0], point_cloud_range[3], voxel_size[0] * 8],
-        ybound=[point_cloud_range[1], point_cloud_range[4], voxel_size[1] * 8],
         zbound=[-10.0, 10.0, 20.0],
         dbound=dbound,
+        bev_stride=bev_stride,  # 2 m cells, the lidar branch's grid
         downsample=1,
     ),
     pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=4),
     pts_middle_encoder=dict(
         type="SparseEncoder",
-        in_channels=4,
-        sparse_shape=[41, 256, 256],  # (Z + 1, Y, X) of the 40 x 256 x 256 voxel grid
+        in_channels=4,  # the grid is the geometry's sparse_shape: (Z + 1, Y, X) = (41, 256, 256)
         base_channels=8,
         output_channels=32,
         encoder_channels=[[8, 8, 16], [16, 16, 32], [32, 32, 64], [64, 64]],
@@ -60,17 +58,12 @@ object_head = dict(
     common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2)),
     share_conv_channel=64,
     head_conv=32,
-    point_cloud_range=point_cloud_range,
-    voxel_size=voxel_size,
     out_size_factor=out_size_factor,
     train_cfg=dict(gaussian_overlap=0.1, min_radius=2, max_objs=500,
                    code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]),
-    test_cfg=dict(post_center_limit_range=[-40.0, -40.0, -10.0, 40.0, 40.0, 10.0], max_per_img=500,
-                  score_threshold=0.05, pre_max_size=1000, post_max_size=83, nms_type="rotate", nms_thr=0.2),
+    test_cfg=dict(max_per_img=500, score_threshold=0.05, pre_max_size=1000, post_max_size=83, nms_type="rotate",
+                  nms_thr=0.2),
 )
-# BEV map segmentation of the six layers on the grid of the tiny range at 0.5 m (BEVFusion: +-50 m).
-map_range = [point_cloud_range[0], point_cloud_range[1], point_cloud_range[3], point_cloud_range[4]]
-map_resolution = 0.5
-map_head = dict(type="BEVSegHead", in_channels=128, input_range=map_range, output_range=map_range,
-                resolution=map_resolution, channels=64, num_convs=2, loss="focal")
+# BEV map segmentation of the six layers on the geometry's map grid (the tiny range at 0.5 m; BEVFusion: +-50 m).
+map_head = dict(type="BEVSegHead", in_channels=128, channels=64, num_convs=2, loss="focal")
 model = dict(type="BEVFusion", embedding=embedding, decoder=decoder, heads=dict(object=object_head, map=map_head))

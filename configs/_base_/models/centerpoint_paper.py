@@ -22,12 +22,10 @@ model = dict(
             common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2)),
             share_conv_channel=64,
             head_conv=64,
-            point_cloud_range=point_cloud_range,
-            voxel_size=voxel_size,
             out_size_factor=out_size_factor,
             train_cfg=dict(gaussian_overlap=0.1, min_radius=2, max_objs=500,
                            code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]),
-            test_cfg=dict(post_center_limit_range=[-61.2, -61.2, -10.0, 61.2, 61.2, 10.0], max_per_img=500,
+            test_cfg=dict(max_per_img=500,  # post_center_limit_range: the geometry's range + 8 m (mmdet3d: 61.2)
                           score_threshold=0.1, pre_max_size=1000, post_max_size=83, nms_type="rotate", nms_thr=0.2),
         ),
     ),

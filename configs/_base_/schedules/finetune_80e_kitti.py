@@ -1,4 +1,4 @@
-# Fine-tuning schedule on KITTI (SPEC.md section 4): 80 epochs.
+# Fine-tuning schedule on KITTI (docs/method.md, "Hyper-parameters"): 80 epochs.
 lr = 3e-3
 train_cfg = dict(by_epoch=True, max_epochs=80, val_interval=5)
 optim_wrapper = dict(optimizer=dict(type="AdamW", lr=lr, weight_decay=0.01), clip_grad=dict(max_norm=10, norm_type=2))

@@ -1,4 +1,4 @@
-# NS-MAE pre-training schedule (SPEC.md section 4): 50 epochs, AdamW lr 1e-4, weight
+# NS-MAE pre-training schedule (docs/method.md, "Hyper-parameters"): 50 epochs, AdamW lr 1e-4, weight
 # decay 0.01, one-cycle, gradient clip 35, early stopping on the validation
 # reconstruction error.
 lr = 1e-4

@@ -1,10 +1,12 @@
-"""Datasets in the nsmae info format (docs/dataset_format.md) and the nuScenes box conversions.
+"""Datasets in the nsmae info format (docs/dataset_format.md).
 
 The synthetic generator lives in :mod:`nsmae.datasets.synthetic` and the converters of nuScenes and KITTI in
 :mod:`nsmae.datasets.converters` (imported on their own). :class:`~nsmae.datasets.mcap.McapDataset` reads robot
-logs (MCAP: ROS 1, ROS 2, Foxglove) directly.
+logs (MCAP: ROS 1, ROS 2, Foxglove) directly. The nuScenes and KITTI box formats live in
+:mod:`nsmae.structures` (``nuscenes``, ``kitti``).
 """
 
+from nsmae.datasets.collate import build_collate, default_collate, multimodal_collate
 from nsmae.datasets.infos import (
     SUPPORTED_VERSIONS,
     check_relative_path,
@@ -15,14 +17,6 @@ from nsmae.datasets.infos import (
 )
 from nsmae.datasets.mcap import McapDataset
 from nsmae.datasets.multimodal import MultiModalDataset, label_subset
-from nsmae.datasets.nusc_format import (
-    global_boxes_to_lidar,
-    lidar_boxes_to_global,
-    lidar_boxes_to_nusc,
-    nusc_gt_boxes,
-    quaternion_to_rotmat,
-    rotmat_to_quaternion,
-)
 
 __all__ = [
     "SUPPORTED_VERSIONS",
@@ -34,10 +28,7 @@ __all__ = [
     "MultiModalDataset",
     "McapDataset",
     "label_subset",
-    "lidar_boxes_to_global",
-    "global_boxes_to_lidar",
-    "lidar_boxes_to_nusc",
-    "nusc_gt_boxes",
-    "rotmat_to_quaternion",
-    "quaternion_to_rotmat",
+    "build_collate",
+    "default_collate",
+    "multimodal_collate",
 ]

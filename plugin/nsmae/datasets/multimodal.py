@@ -37,19 +37,26 @@ What the pipeline adds is documented in :mod:`nsmae.pipelines`.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from torch.utils.data import Dataset
 
 from nsmae.datasets.infos import load_infos, resolve_path
-from nsmae.datasets.nusc_format import nusc_gt_boxes
 from nsmae.errors import ConfigError, DataError
-from nsmae.evaluation.nuscenes import DETECTION_NAMES
 from nsmae.pipelines import Compose
 from nsmae.registry import DATASETS
-from nsmae.structures import CLASSES, wrap_angle
+from nsmae.structures import (
+    CLASSES,
+    Geometry,
+    camera_block,
+    kitti_anno_from_info,
+    kitti_camera_geometry,
+    nusc_gt_boxes,
+    pose_block,
+    wrap_angle,
+)
 
 __all__ = ["MultiModalDataset", "label_subset"]
 
@@ -92,8 +99,10 @@ class MultiModalDataset(Dataset):
         test_mode: False: every sample must have ``annos`` (labels are loaded).
             True: labels are optional (evaluation, inference, pre-training on
             unlabelled logs); they are loaded when every selected sample has them.
-        classes: class names; a label is the index of its name here (default
-            :data:`nsmae.structures.CLASSES`).
+        classes: class names; a label is the index of its name here (handed down from the config's
+            ``class_names``; default: the info file's ``metainfo.classes``).
+        geometry: the config's :class:`~nsmae.structures.Geometry`, handed down (with ``classes``) to
+            each pipeline step that takes it.
         with_nusc_gt: add ``gt_nusc_boxes`` when the dataset has labels; with ``sample_token`` and
             ``ego_translation`` (always present) it is what
             :class:`~nsmae.evaluation.nuscenes.NuScenesMetric` reads (default: ``test_mode``).
@@ -102,7 +111,8 @@ class MultiModalDataset(Dataset):
     def __init__(self, data_root: str | os.PathLike, ann_file: str | os.PathLike, pipeline: Sequence | None = None,
                  load_interval: int = 1, label_ratio: float | None = None, label_seed: int = 0,
                  cameras: Sequence[str] | None = None, max_sweeps: int | None = None, test_mode: bool = False,
-                 classes: Sequence[str] | None = None, with_nusc_gt: bool | None = None):
+                 classes: Sequence[str] | None = None, with_nusc_gt: bool | None = None,
+                 geometry: Geometry | Mapping | None = None):
         self.data_root = Path(data_root)
         if not self.data_root.is_dir():
             raise DataError(f"MultiModalDataset: data_root {self.data_root} is not a directory")
@@ -132,7 +142,7 @@ class MultiModalDataset(Dataset):
         if max_sweeps is not None and int(max_sweeps) < 0:
             raise ConfigError(f"MultiModalDataset: max_sweeps must be >= 0 or None, got {max_sweeps}")
         self.max_sweeps = None if max_sweeps is None else int(max_sweeps)
-        self.classes = tuple(CLASSES if classes is None else classes)
+        self.classes = tuple(self.metainfo["classes"] if classes is None else classes)
         self._label_of = {n: i for i, n in enumerate(self.classes)}
         self.test_mode = bool(test_mode)
         unlabelled = [int(i) for i in self.indices if "annos" not in self.data_list[int(i)]]
@@ -143,7 +153,10 @@ class MultiModalDataset(Dataset):
                             f"training needs labels. Set test_mode=True for unlabelled data.")
         self.with_labels = not unlabelled
         self.with_nusc_gt = self.test_mode if with_nusc_gt is None else bool(with_nusc_gt)
-        self.pipeline = Compose(pipeline or [])
+        self.geometry = None if geometry is None else Geometry.build(geometry, "MultiModalDataset")
+        ctx = {"classes": self.classes} if self.geometry is None else {"geometry": self.geometry,
+                                                                        "classes": self.classes}
+        self.pipeline = Compose(pipeline or [], context=ctx)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -185,26 +198,11 @@ class MultiModalDataset(Dataset):
             for k, sw in enumerate(sweeps)
         ]
         cams = [s["cameras"][c] for c in self.cameras]
-        n = len(cams)
-        k4 = np.tile(np.eye(4), (n, 1, 1))
-        k4[:, :3, :3] = _f64([c["cam_intrinsic"] for c in cams]).reshape(n, 3, 3)
-        cam2lidar = _f64([c["cam2lidar"] for c in cams]).reshape(n, 4, 4)
-        lidar2cam = np.linalg.inv(cam2lidar)
-        res.update({
-            "cam_names": list(self.cameras),
-            "img_paths": [self._resolve(c["path"], f"{p}.cameras.{name}.path") for c, name in zip(cams, self.cameras)],
-            "img_sizes": np.array([[c["height"], c["width"]] for c in cams], dtype=np.int64).reshape(n, 2),
-            "cam_intrinsic": k4.astype(np.float32),
-            "cam2lidar": cam2lidar.astype(np.float32),
-            "lidar2cam": lidar2cam.astype(np.float32),
-            "lidar2img": (k4 @ lidar2cam).astype(np.float32),
-            "cam2ego": _f64([c["cam2ego"] for c in cams]).reshape(n, 4, 4).astype(np.float32),
-            "img_aug_matrix": np.tile(np.eye(4, dtype=np.float32), (n, 1, 1)),
-            "lidar_aug_matrix": np.eye(4, dtype=np.float32),
-            "lidar2ego": _f64(lidar["lidar2ego"]),
-            "ego2global": _f64(s["ego2global"]),
-        })
-        res["ego_translation"] = res["ego2global"][:3, 3].copy()
+        res["cam_names"] = list(self.cameras)
+        res["img_paths"] = [self._resolve(c["path"], f"{p}.cameras.{name}.path") for c, name in zip(cams, self.cameras)]
+        res.update(camera_block([c["cam_intrinsic"] for c in cams], [c["cam2lidar"] for c in cams],
+                                [c["cam2ego"] for c in cams], [[c["height"], c["width"]] for c in cams]))
+        res.update(pose_block(lidar["lidar2ego"], s["ego2global"]))
         if "map" in s:
             res["map_path"] = self._resolve(s["map"]["path"], f"{p}.map.path")
             res["map_range"] = tuple(float(v) for v in s["map"]["range"])
@@ -214,14 +212,10 @@ class MultiModalDataset(Dataset):
             res.update(self._labels(s["annos"]))
         if self.with_nusc_gt and self.with_labels:
             res["gt_nusc_boxes"] = self._nusc_boxes(s, res["lidar2ego"], res["ego2global"])
-        if "kitti_calib" in s:  # KITTI: the label frame (rectified camera 0) and P2, for KITTI-form predictions
-            from nsmae.datasets.converters.kitti import kitti_camera_geometry
-
+        if "kitti_calib" in s:  # KITTI: the label frame (rectified camera 0) and P2; KittiMetric labels with them
             geo = kitti_camera_geometry(s["kitti_calib"], f"{p}.kitti_calib")
             res["kitti_lidar2rect"], res["kitti_P2"] = geo["lidar2rect"], geo["P2"]
         if self.with_labels and "kitti" in s.get("annos", {}):
-            from nsmae.datasets.converters.kitti import kitti_anno_from_info
-
             res["gt_kitti_anno"] = kitti_anno_from_info(s)
         return res
 
@@ -250,7 +244,7 @@ class MultiModalDataset(Dataset):
         a = s["annos"]
         names = np.asarray(a["gt_names"], dtype=object)
         m = len(names)
-        keep = np.isin(names, DETECTION_NAMES) if m else np.zeros(0, bool)
+        keep = np.isin(names, CLASSES) if m else np.zeros(0, bool)
         boxes = np.concatenate([_f64(a["gt_boxes"]).reshape(m, 7), _f64(a["gt_velocity"]).reshape(m, 2)], axis=1)
         return nusc_gt_boxes(boxes[keep], list(names[keep]), list(np.asarray(a["gt_attrs"], dtype=object)[keep]),
                              np.asarray(a["num_lidar_pts"], dtype=np.int64).reshape(m)[keep], s["token"],

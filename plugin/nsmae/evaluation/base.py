@@ -9,10 +9,13 @@ sample). ``process`` appends whatever ``compute_metrics`` needs to
 ranks). The runner then gathers ``results`` from all ranks, calls
 ``compute_metrics(results)`` on every rank and uses the returned flat
 ``dict[str, float]`` for logging, best-checkpoint selection and early stopping.
+With ``test.py --out``, ``format_results(results, out)`` then writes the benchmark's own files
+(a nuScenes submission, KITTI label files) from the same gathered results.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 
@@ -37,6 +40,14 @@ class BaseMetric:
     def compute_metrics(self, results: list) -> dict[str, float]:
         """Reduce the gathered results of all ranks to named scalars."""
         raise NotImplementedError
+
+    def format_results(self, results: list, out: str | os.PathLike) -> str | None:
+        """Write the benchmark's own files of the gathered ``results`` beside ``out`` (``test.py --out``).
+
+        Called on the main rank after the evaluation run; returns a line saying what was written, or None
+        (the default: a metric without an official submission format writes nothing).
+        """
+        return None
 
     def evaluate(self, results: list | None = None) -> dict[str, float]:
         """``compute_metrics`` on ``results`` (default: this rank's own), with the prefix applied."""

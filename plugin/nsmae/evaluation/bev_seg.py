@@ -22,7 +22,7 @@ valid pixels.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -31,11 +31,11 @@ import torch
 from nsmae.errors import ConfigError, DataError
 from nsmae.evaluation.base import BaseMetric
 from nsmae.registry import METRICS
-from nsmae.structures import MAP_LAYERS
+from nsmae.structures import MAP_LAYERS, Geometry
 
 __all__ = ["MAP_CLASSES", "BEVFUSION_THRESHOLDS", "bev_seg_counts", "summarize_bev_seg", "BEVSegMetric"]
 
-#: BEV map layers, in the package's channel order (CONVENTIONS.md).
+#: BEV map layers, in the package's channel order (docs/conventions.md, "Classes and map layers").
 MAP_CLASSES = MAP_LAYERS
 #: The probability thresholds BEVFusion sweeps.
 BEVFUSION_THRESHOLDS = (0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65)
@@ -87,7 +87,8 @@ def bev_seg_counts(pred: Any, gt: Any, thresholds: Sequence[float] = BEVFUSION_T
     return tuple(c.cpu().numpy().astype(np.int64) for c in (tp, fp, fn))
 
 
-def summarize_bev_seg(tp: np.ndarray, fp: np.ndarray, fn: np.ndarray, thresholds: Sequence[float] = BEVFUSION_THRESHOLDS,
+def summarize_bev_seg(tp: np.ndarray, fp: np.ndarray, fn: np.ndarray,
+                      thresholds: Sequence[float] = BEVFUSION_THRESHOLDS,
                       classes: Sequence[str] = MAP_CLASSES) -> dict[str, float]:
     """IoUs from summed counts.
 
@@ -129,20 +130,21 @@ class BEVSegMetric(BaseMetric):
     Tensors (any device) or NumPy arrays. Only the ``(C, T)`` counts are kept.
 
     Args:
-        classes: the C layer names, in channel order.
+        map_classes: the C layer names, in channel order.
         thresholds: probability thresholds to sweep (must include 0.5).
-        grid_size: expected ``(Y, X)`` of the maps; None skips the check.
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the runner): the maps must
+            be its ``map_shape`` ``(Y, X)``; None skips the shape check.
         prefix: prefix of every returned name.
     """
 
-    def __init__(self, classes: Sequence[str] = MAP_CLASSES, thresholds: Sequence[float] = BEVFUSION_THRESHOLDS,
-                 grid_size: Sequence[int] | None = (200, 200), prefix: str | None = None):
+    def __init__(self, map_classes: Sequence[str] = MAP_CLASSES, thresholds: Sequence[float] = BEVFUSION_THRESHOLDS,
+                 geometry: Geometry | Mapping | None = None, prefix: str | None = None):
         super().__init__(prefix=prefix)
-        self.classes = tuple(classes)
+        self.map_classes = tuple(map_classes)
         self.thresholds = tuple(float(t) for t in thresholds)
         if sum(np.isclose(t, 0.5) for t in self.thresholds) != 1:
             raise ConfigError(f"BEVSegMetric: thresholds must include 0.5 once, got {list(self.thresholds)}")
-        self.grid_size = tuple(grid_size) if grid_size is not None else None
+        self.grid_size = None if geometry is None else Geometry.build(geometry, "BEVSegMetric").map_shape
 
     def process(self, batch: dict, predictions: list) -> None:
         if "gt_masks_bev" not in batch:
@@ -150,19 +152,19 @@ class BEVSegMetric(BaseMetric):
         gt, valid = batch["gt_masks_bev"], batch.get("gt_masks_bev_valid")
         if len(gt) != len(predictions):
             raise DataError(f"BEVSegMetric: {len(predictions)} predictions for {len(gt)} GT maps")
-        total = np.zeros((3, len(self.classes), len(self.thresholds)), np.int64)
+        total = np.zeros((3, len(self.map_classes), len(self.thresholds)), np.int64)
         for i, pred in enumerate(predictions):
             if "masks_bev" not in pred:
                 raise DataError(f"BEVSegMetric: prediction {i} has no 'masks_bev' (it has {sorted(pred)})")
             masks = pred["masks_bev"]
             shape = tuple(masks.shape)
-            expected = (len(self.classes), *self.grid_size) if self.grid_size else None
-            if len(shape) != 3 or shape[0] != len(self.classes) or (expected and shape != expected):
+            expected = (len(self.map_classes), *self.grid_size) if self.grid_size else None
+            if len(shape) != 3 or shape[0] != len(self.map_classes) or (expected and shape != expected):
                 raise DataError(f"BEVSegMetric: prediction {i} 'masks_bev' has shape {shape}; expected (C, Y, X) = "
-                                f"{expected or (len(self.classes), 'Y', 'X')} for classes {list(self.classes)}")
+                                f"{expected or (len(self.map_classes), 'Y', 'X')} for classes {list(self.map_classes)}")
             total += np.stack(bev_seg_counts(masks, gt[i], self.thresholds, None if valid is None else valid[i]))
         self.results.append(total)
 
     def compute_metrics(self, results: list) -> dict[str, float]:
-        tp, fp, fn = np.sum(results, axis=0) if results else np.zeros((3, len(self.classes), len(self.thresholds)))
-        return summarize_bev_seg(tp, fp, fn, self.thresholds, self.classes)
+        tp, fp, fn = np.sum(results, axis=0) if results else np.zeros((3, len(self.map_classes), len(self.thresholds)))
+        return summarize_bev_seg(tp, fp, fn, self.thresholds, self.map_classes)

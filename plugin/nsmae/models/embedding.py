@@ -15,6 +15,7 @@ from torch import nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 from nsmae.typing import Batch, Tensor
 
 
@@ -43,6 +44,8 @@ class EmbeddingNetwork(nn.Module):
         pts_middle_encoder: voxel features -> BEV map (SparseEncoder, PointPillarsScatter).
         fuser: optional fuser config (ConvFuser, ConcatFuser); without one, a single branch's BEV
             map is the fused map and two maps are concatenated.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector or the
+            pre-trainer); every part whose constructor takes ``geometry`` gets it.
 
     ``forward(batch, img=None, voxels=None, num_points=None, voxel_coords=None, sparse_depth=None)``
     reads the batch keys ``img`` (B, N, 3, H, W), ``cam_intrinsic``, ``cam2lidar``,
@@ -68,20 +71,23 @@ class EmbeddingNetwork(nn.Module):
         pts_voxel_encoder: dict | None = None,
         pts_middle_encoder: dict | None = None,
         fuser: dict | None = None,
+        geometry: Geometry | Mapping | None = None,
     ):
         super().__init__()
+        ctx = {} if geometry is None else {"geometry": Geometry.build(geometry, "EmbeddingNetwork")}
+        self.geometry = ctx.get("geometry")
         if img_backbone is None and pts_middle_encoder is None:
             raise ConfigError("EmbeddingNetwork needs a camera branch (img_backbone + view_transform), a lidar "
                               "branch (pts_voxel_encoder + pts_middle_encoder), or both")
         if pts_middle_encoder is not None and pts_voxel_encoder is None:
             raise ConfigError("EmbeddingNetwork: pts_middle_encoder is set but pts_voxel_encoder is not "
                               "(e.g. HardSimpleVFE)")
-        self.img_backbone = MODELS.build(img_backbone) if img_backbone else None
-        self.img_neck = MODELS.build(img_neck) if img_neck else None
-        self.view_transform = MODELS.build(view_transform) if view_transform else None
-        self.pts_voxel_encoder = MODELS.build(pts_voxel_encoder) if pts_voxel_encoder else None
-        self.pts_middle_encoder = MODELS.build(pts_middle_encoder) if pts_middle_encoder else None
-        self.fuser = MODELS.build(fuser) if fuser else None
+        self.img_backbone = MODELS.build(img_backbone, context=ctx) if img_backbone else None
+        self.img_neck = MODELS.build(img_neck, context=ctx) if img_neck else None
+        self.view_transform = MODELS.build(view_transform, context=ctx) if view_transform else None
+        self.pts_voxel_encoder = MODELS.build(pts_voxel_encoder, context=ctx) if pts_voxel_encoder else None
+        self.pts_middle_encoder = MODELS.build(pts_middle_encoder, context=ctx) if pts_middle_encoder else None
+        self.fuser = MODELS.build(fuser, context=ctx) if fuser else None
         vfe_args = inspect.signature(self.pts_voxel_encoder.forward).parameters if self.pts_voxel_encoder else {}
         self._vfe_takes_coords = "voxel_coords" in vfe_args
         self._vfe_takes_img = "img_feats" in vfe_args  # voxel-level camera fusion (VFF's VoxelImageFusion)
@@ -99,8 +105,8 @@ class EmbeddingNetwork(nn.Module):
         if tuple(cam_grid) != tuple(lidar_grid):
             raise ConfigError(
                 f"EmbeddingNetwork: the camera BEV map is {tuple(cam_grid)} (Y, X) but the lidar BEV map "
-                f"is {tuple(lidar_grid)}; make view_transform's xbound/ybound/downsample and the lidar "
-                f"grid (point_cloud_range / voxel_size / encoder stride) give the same BEV grid"
+                f"is {tuple(lidar_grid)}; both follow the geometry: make view_transform's bev_stride equal "
+                f"the lidar encoder's stride (8 for the SECOND layout)"
             )
 
     @property
@@ -127,7 +133,7 @@ class EmbeddingNetwork(nn.Module):
         if self.has_camera:
             img = batch["img"] if img is None else img
             if img.dim() != 5:
-                raise DataError(f"EmbeddingNetwork: img must be (B, N, 3, H, W), got {tuple(img.shape)}")
+                raise ValueError(f"EmbeddingNetwork: img must be (B, N, 3, H, W), got {tuple(img.shape)}")
             feats = self.img_backbone(img.flatten(0, 1))  # (B*N, 3, H, W) -> tuple of (B*N, C, H/s, W/s)
             if self.img_neck is not None:
                 feats = self.img_neck(feats)

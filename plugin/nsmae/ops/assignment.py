@@ -14,15 +14,12 @@ on matrices with ties, too.
 
 ``+inf`` entries mark forbidden pairs; a matrix with no feasible complete assignment of the smaller
 side raises ``ValueError("cost matrix is infeasible")``; NaN or ``-inf`` entries raise
-``ValueError("matrix contains invalid numeric entries")`` (both as :class:`nsmae.errors.DataError`,
-a ``ValueError``), as SciPy does.
+``ValueError("matrix contains invalid numeric entries")``, as SciPy does.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from nsmae.errors import DataError
 
 __all__ = ["linear_sum_assignment"]
 
@@ -82,15 +79,15 @@ def linear_sum_assignment(cost: np.ndarray, maximize: bool = False) -> tuple[np.
         ``cost[row_ind, col_ind].sum()`` is optimal. Every row is assigned when ``N <= M``, every
         column when ``N > M``.
     Raises:
-        DataError (a ValueError): ``cost`` is not 2-D, contains NaN or ``-inf`` (``+inf`` when
+        ValueError: ``cost`` is not 2-D, contains NaN or ``-inf`` (``+inf`` when
             maximising), or admits no assignment of finite total.
     """
     c = np.asarray(cost)
     if c.ndim != 2:
-        raise DataError(f"linear_sum_assignment: expected a matrix (2-D array), got a {c.ndim}-D array "
-                        f"of shape {c.shape}")
+        raise ValueError(f"linear_sum_assignment: expected a matrix (2-D array), got a {c.ndim}-D array "
+                         f"of shape {c.shape}")
     if not (np.issubdtype(c.dtype, np.number) or c.dtype == np.bool_) or np.iscomplexobj(c):
-        raise DataError(f"linear_sum_assignment: expected a real numeric matrix, got dtype {c.dtype}")
+        raise ValueError(f"linear_sum_assignment: expected a real numeric matrix, got dtype {c.dtype}")
     c = c.astype(np.float64)
     transpose = c.shape[1] < c.shape[0]
     if transpose:
@@ -98,8 +95,8 @@ def linear_sum_assignment(cost: np.ndarray, maximize: bool = False) -> tuple[np.
     if maximize:
         c = -c
     if np.isnan(c).any() or np.isneginf(c).any():
-        raise DataError("linear_sum_assignment: matrix contains invalid numeric entries (NaN or -inf"
-                        f"{', or +inf with maximize=True' if maximize else ''})")
+        raise ValueError("linear_sum_assignment: matrix contains invalid numeric entries (NaN or -inf"
+                         f"{', or +inf with maximize=True' if maximize else ''})")
     nr, nc = c.shape
     if nr == 0 or nc == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -112,8 +109,8 @@ def linear_sum_assignment(cost: np.ndarray, maximize: bool = False) -> tuple[np.
     for cur_row in range(nr):
         sink, min_val, spc, sr, sc = _augmenting_path(c, u, v, path, row4col, cur_row)
         if sink < 0:
-            raise DataError(f"linear_sum_assignment: cost matrix is infeasible (no assignment of finite total "
-                            f"cost for a {_shape_text(cost)} matrix; +inf marks forbidden pairs)")
+            raise ValueError(f"linear_sum_assignment: cost matrix is infeasible (no assignment of finite total "
+                             f"cost for a {_shape_text(cost)} matrix; +inf marks forbidden pairs)")
         # Dual update of the visited rows and columns (Crouse's step 4).
         u[cur_row] += min_val
         others = sr.copy()

@@ -29,26 +29,18 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
+from nsmae.structures.geometry import grid_cells as _grid_cells
 
 __all__ = ["grid_cells", "bev_cell_index", "bev_pool"]
 
 
 def grid_cells(bound: Sequence[float], name: str = "bound") -> int:
-    """The number of cells of one grid axis ``[min, max, step]``: ``(max - min) / step``, which must be
-    a positive whole number (up to 1e-6 relative rounding)."""
+    """The number of cells of one grid axis ``[min, max, step]`` (the package's one rounding rule,
+    :func:`nsmae.structures.grid_cells`: a positive whole number up to 1e-6 relative rounding)."""
     if len(bound) != 3:
         raise ConfigError(f"{name} must be [min, max, step], got {list(bound)!r}")
-    lo, hi, step = (float(v) for v in bound)
-    if not step > 0 or not hi > lo:
-        raise ConfigError(f"{name} = {list(bound)!r}: need max > min and step > 0")
-    n = (hi - lo) / step
-    n_int = round(n)
-    if n_int < 1 or abs(n - n_int) > 1e-6 * max(1.0, n):
-        raise ConfigError(
-            f"{name} = {list(bound)!r}: (max - min) / step = {n:.6g} is not a whole number of cells"
-        )
-    return n_int
+    return _grid_cells(*bound, what=f"{name} = {list(bound)!r}")
 
 
 def bev_cell_index(
@@ -69,11 +61,12 @@ def bev_cell_index(
         ``(B, ...)`` int64: ``((b * Z + iz) * Y + iy) * X + ix`` into the grid ``(B, Z, Y, X)``
         (rows along y, columns along x, origin at ``(x_min, y_min, z_min)``), or -1.
     """
-    if not isinstance(points, Tensor) or points.dim() < 2 or points.shape[-1] != 3:
-        shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
-        raise DataError(f"bev_cell_index: points must be a (B, ..., 3) tensor, got {shape}")
+    if not isinstance(points, Tensor):
+        raise TypeError(f"bev_cell_index: points must be a (B, ..., 3) tensor, got {type(points).__name__}")
+    if points.dim() < 2 or points.shape[-1] != 3:
+        raise ValueError(f"bev_cell_index: points must be a (B, ..., 3) tensor, got {tuple(points.shape)}")
     if not points.is_floating_point():
-        raise DataError(f"bev_cell_index: points must be floating point, got {points.dtype}")
+        raise TypeError(f"bev_cell_index: points must be floating point, got {points.dtype}")
     sizes = [grid_cells(b, n) for b, n in ((xbound, "xbound"), (ybound, "ybound"), (zbound, "zbound"))]
     nx, ny, nz = sizes
     batch = points.shape[0]
@@ -86,7 +79,7 @@ def bev_cell_index(
     b = torch.arange(batch, device=points.device).view(batch, *([1] * (points.dim() - 2)))
     flat = ((b * nz + iz) * ny + iy) * nx + ix
     if batch * nz * ny * nx >= 2**62:  # pragma: no cover - a grid that large cannot be allocated anyway
-        raise DataError(f"bev_cell_index: grid {batch}x{nz}x{ny}x{nx} overflows int64")
+        raise ValueError(f"bev_cell_index: grid {batch}x{nz}x{ny}x{nx} overflows int64")
     return torch.where(inside, flat, torch.full_like(flat, -1))
 
 
@@ -104,18 +97,22 @@ def bev_pool(feats: Tensor, index: Tensor, num_cells: int) -> Tensor:
         ``(num_cells, C)``: per cell, the sum of its points' features (zero for empty cells), a view
         of a ``(num_cells + 1, C)`` buffer; reshape it to ``(B, Z, Y, X, C)``.
     """
-    if not isinstance(feats, Tensor) or feats.dim() < 1:
-        raise DataError(f"bev_pool: feats must be a (..., C) tensor, got {type(feats).__name__}")
+    if not isinstance(feats, Tensor):
+        raise TypeError(f"bev_pool: feats must be a (..., C) tensor, got {type(feats).__name__}")
+    if feats.dim() < 1:
+        raise ValueError(f"bev_pool: feats must be a (..., C) tensor, got {tuple(feats.shape)}")
     if not isinstance(index, Tensor) or index.dtype not in (torch.int64, torch.int32):
         got = index.dtype if isinstance(index, Tensor) else type(index).__name__
-        raise DataError(f"bev_pool: index must be an int64 (or int32) tensor, got {got}")
+        raise TypeError(f"bev_pool: index must be an int64 (or int32) tensor, got {got}")
     if tuple(index.shape) != tuple(feats.shape[:-1]):
-        raise DataError(
+        raise ValueError(
             f"bev_pool: index shape {tuple(index.shape)} must equal the leading shape of feats "
             f"{tuple(feats.shape[:-1])} (feats has shape {tuple(feats.shape)})"
         )
-    if not isinstance(num_cells, int) or num_cells < 1:
-        raise DataError(f"bev_pool: num_cells must be a positive int, got {num_cells!r}")
+    if not isinstance(num_cells, int):
+        raise TypeError(f"bev_pool: num_cells must be a positive int, got {num_cells!r}")
+    if num_cells < 1:
+        raise ValueError(f"bev_pool: num_cells must be a positive int, got {num_cells!r}")
     channels = feats.shape[-1]
     src = feats.reshape(-1, channels)  # (P, C)
     idx = index.reshape(-1).long()  # (P,)

@@ -29,8 +29,6 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from nsmae.errors import DataError
-
 __all__ = ["box_overlap_bev", "box_iou_rotated_bev", "box_iou_3d"]
 
 # Box pairs handed to the polygon kernel at once (about 3 KiB of temporaries per pair).
@@ -45,25 +43,25 @@ _BEV_COLUMNS = (0, 1, 3, 4, 6)
 def _check_pair(boxes_a: Tensor, boxes_b: Tensor, aligned: bool, min_cols: int, name: str) -> None:
     for label, boxes in (("boxes_a", boxes_a), ("boxes_b", boxes_b)):
         if not isinstance(boxes, Tensor):
-            raise DataError(f"{name}: {label} must be a torch.Tensor, got {type(boxes).__name__}")
+            raise TypeError(f"{name}: {label} must be a torch.Tensor, got {type(boxes).__name__}")
         if boxes.dim() != 2:
-            raise DataError(f"{name}: {label} must have shape (N, D), got {tuple(boxes.shape)}")
+            raise ValueError(f"{name}: {label} must have shape (N, D), got {tuple(boxes.shape)}")
         cols = boxes.shape[1]
         if cols < min_cols or (min_cols == 5 and cols == 6):
             allowed = "5 columns (x, y, dx, dy, yaw) or " if min_cols == 5 else ""
-            raise DataError(
+            raise ValueError(
                 f"{name}: {label} needs {allowed}at least 7 columns (x, y, z, dx, dy, dz, yaw), "
                 f"got shape {tuple(boxes.shape)}"
             )
         if boxes.dtype not in _EPS:
-            raise DataError(f"{name}: {label} must be float32 or float64, got {boxes.dtype}")
+            raise TypeError(f"{name}: {label} must be float32 or float64, got {boxes.dtype}")
     if boxes_a.dtype != boxes_b.dtype or boxes_a.device != boxes_b.device:
-        raise DataError(
+        raise ValueError(
             f"{name}: boxes_a ({boxes_a.dtype}, {boxes_a.device}) and boxes_b ({boxes_b.dtype}, "
             f"{boxes_b.device}) must share dtype and device"
         )
     if aligned and boxes_a.shape[0] != boxes_b.shape[0]:
-        raise DataError(
+        raise ValueError(
             f"{name}: aligned=True needs as many boxes in boxes_a as in boxes_b, "
             f"got {boxes_a.shape[0]} and {boxes_b.shape[0]}"
         )
@@ -206,7 +204,7 @@ def box_overlap_bev(boxes_a: Tensor, boxes_b: Tensor, mode: str = "iou", aligned
         (N, M) overlaps, or (N,) when ``aligned``; dtype and device of the inputs.
     """
     if mode not in ("iou", "intersection"):
-        raise DataError(f"box_overlap_bev: mode must be 'iou' or 'intersection', got {mode!r}")
+        raise ValueError(f"box_overlap_bev: mode must be 'iou' or 'intersection', got {mode!r}")
     _check_pair(boxes_a, boxes_b, aligned, 5, "box_overlap_bev")
     bev_a, bev_b = _bev(boxes_a), _bev(boxes_b)
     inter = _pairwise(bev_a, bev_b, aligned, _intersection_kernel)

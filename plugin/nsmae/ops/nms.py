@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import torch
 
-from nsmae.errors import DataError
 from nsmae.ops.box_iou import box_iou_rotated_bev
 from nsmae.typing import Tensor
 
@@ -33,20 +32,24 @@ __all__ = ["nms_rotated_bev", "circle_nms", "batched_nms_rotated_bev"]
 
 def _check(name: str, boxes: Tensor, scores: Tensor, min_cols: int, what: str) -> None:
     if not isinstance(boxes, Tensor) or not isinstance(scores, Tensor):
-        raise DataError(f"{name}: boxes and scores must be torch.Tensors, got {type(boxes).__name__} and "
+        raise TypeError(f"{name}: boxes and scores must be torch.Tensors, got {type(boxes).__name__} and "
                         f"{type(scores).__name__}")
     if boxes.dim() != 2 or boxes.shape[1] < min_cols:
-        raise DataError(f"{name}: boxes must have shape (N, {what}), got {tuple(boxes.shape)}")
+        raise ValueError(f"{name}: boxes must have shape (N, {what}), got {tuple(boxes.shape)}")
     if scores.shape != (boxes.shape[0],):
-        raise DataError(f"{name}: scores must have shape ({boxes.shape[0]},) to match the boxes, got "
-                        f"{tuple(scores.shape)}")
+        raise ValueError(f"{name}: scores must have shape ({boxes.shape[0]},) to match the boxes, got "
+                         f"{tuple(scores.shape)}")
     if not boxes.is_floating_point() or not scores.is_floating_point():
-        raise DataError(f"{name}: boxes and scores must be floating point, got {boxes.dtype} and {scores.dtype}")
+        raise TypeError(f"{name}: boxes and scores must be floating point, got {boxes.dtype} and {scores.dtype}")
 
 
 def _check_max_out(name: str, max_out: int | None) -> None:
-    if max_out is not None and (not isinstance(max_out, int) or isinstance(max_out, bool) or max_out < 0):
-        raise DataError(f"{name}: max_out must be None or an int >= 0, got {max_out!r}")
+    if max_out is None:
+        return
+    if not isinstance(max_out, int) or isinstance(max_out, bool):
+        raise TypeError(f"{name}: max_out must be None or an int >= 0, got {max_out!r}")
+    if max_out < 0:
+        raise ValueError(f"{name}: max_out must be None or an int >= 0, got {max_out!r}")
 
 
 def _greedy(suppress: Tensor, order: Tensor, max_out: int | None) -> Tensor:
@@ -95,8 +98,8 @@ def nms_rotated_bev(boxes: Tensor, scores: Tensor, iou_threshold: float, max_out
     _check("nms_rotated_bev", boxes, scores, 5, "5) or (N, >=7")
     _check_max_out("nms_rotated_bev", max_out)
     if boxes.shape[1] == 6:
-        raise DataError(f"nms_rotated_bev: boxes need 5 columns (x, y, dx, dy, yaw) or at least 7, got "
-                        f"{tuple(boxes.shape)}")
+        raise ValueError(f"nms_rotated_bev: boxes need 5 columns (x, y, dx, dy, yaw) or at least 7, got "
+                         f"{tuple(boxes.shape)}")
     order = _sorted(scores)
     if order.numel() == 0:
         return order
@@ -147,11 +150,14 @@ def batched_nms_rotated_bev(boxes: Tensor, scores: Tensor, labels: Tensor, iou_t
         (K,) long indices into ``boxes``, in descending score order.
     """
     _check("batched_nms_rotated_bev", boxes, scores, 5, "5) or (N, >=7")
-    if labels.shape != scores.shape or labels.is_floating_point():
-        raise DataError(f"batched_nms_rotated_bev: labels must be an integer tensor of shape {tuple(scores.shape)}, "
+    if labels.shape != scores.shape:
+        raise ValueError(f"batched_nms_rotated_bev: labels must be an integer tensor of shape {tuple(scores.shape)}, "
+                         f"got {labels.dtype} {tuple(labels.shape)}")
+    if labels.is_floating_point():
+        raise TypeError(f"batched_nms_rotated_bev: labels must be an integer tensor of shape {tuple(scores.shape)}, "
                         f"got {labels.dtype} {tuple(labels.shape)}")
     if boxes.shape[1] == 6:
-        raise DataError(f"batched_nms_rotated_bev: boxes need 5 columns or at least 7, got {tuple(boxes.shape)}")
+        raise ValueError(f"batched_nms_rotated_bev: boxes need 5 columns or at least 7, got {tuple(boxes.shape)}")
     _check_max_out("batched_nms_rotated_bev", max_out)
     if boxes.shape[0] == 0:
         return torch.zeros(0, dtype=torch.long, device=boxes.device)

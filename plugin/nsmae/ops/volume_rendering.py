@@ -1,7 +1,7 @@
 """Discrete volume rendering along rays (NeRF alpha compositing), with a hand-written backward.
 
 For one ray with samples ``i = 0 .. S-1``, densities ``sigma_i >= 0`` and spacings
-``delta_i`` (metres), exactly as SPEC section 3 / the paper's eqs. (2)-(4)::
+``delta_i`` (metres), exactly as docs/method.md, "Volume rendering" (the paper's eqs. (2)-(4))::
 
     T_i = exp(-sum_{j<i} sigma_j delta_j)          transmittance before sample i
     w_i = T_i (1 - exp(-sigma_i delta_i))          weight of sample i
@@ -45,8 +45,6 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
-
-from nsmae.errors import DataError
 
 __all__ = ["RenderOutput", "render_rays"]
 
@@ -137,12 +135,12 @@ def _flat_samples(x: Tensor | float, lead: torch.Size, num_samples: int, name: s
     try:
         torch.broadcast_shapes(x.shape, (*lead, num_samples))
     except RuntimeError as e:
-        raise DataError(
+        raise ValueError(
             f"render_rays: {name} of shape {tuple(x.shape)} does not broadcast to sigma's shape "
             f"{(*lead, num_samples)}"
         ) from e
     if x.shape[-1] != num_samples:
-        raise DataError(f"render_rays: {name} must have S={num_samples} samples in its last dim, got {tuple(x.shape)}")
+        raise ValueError(f"render_rays: {name} must have S={num_samples} samples in its last dim, got {tuple(x.shape)}")
     if all(s == 1 for s in x.shape[:-1]):
         return x.reshape(1, num_samples)
     return x.broadcast_to((*lead, num_samples)).reshape(-1, num_samples)
@@ -175,13 +173,15 @@ def render_rays(
     Returns:
         :class:`RenderOutput` (weights, transmittance, rendered, depth, acc).
     """
-    if not isinstance(sigma, Tensor) or not sigma.is_floating_point() or sigma.dim() < 1:
-        raise DataError(f"render_rays: sigma must be a floating tensor of shape (..., S), got {sigma!r:.80}")
+    if not isinstance(sigma, Tensor) or not sigma.is_floating_point():
+        raise TypeError(f"render_rays: sigma must be a floating tensor of shape (..., S), got {sigma!r:.80}")
+    if sigma.dim() < 1:
+        raise ValueError(f"render_rays: sigma must be a floating tensor of shape (..., S), got {sigma!r:.80}")
     lead, num_samples = sigma.shape[:-1], sigma.shape[-1]
     if num_samples == 0:
-        raise DataError("render_rays: sigma has zero samples per ray (S = 0)")
+        raise ValueError("render_rays: sigma has zero samples per ray (S = 0)")
     if values is not None and (values.dim() != sigma.dim() + 1 or values.shape[:-1] != sigma.shape):
-        raise DataError(
+        raise ValueError(
             f"render_rays: values must have shape sigma.shape + (C,) = {(*sigma.shape, 'C')}, "
             f"got {tuple(values.shape)}"
         )
@@ -204,17 +204,17 @@ def render_rays(
 
         if isinstance(background, str):
             if background != "far":
-                raise DataError(f"render_rays: background must be None, 'far' or a tensor, got {background!r}")
+                raise ValueError(f"render_rays: background must be None, 'far' or a tensor, got {background!r}")
             far = t_f[:, -1] + deltas_f[:, -1]  # (R,) or (1,): far plane, from the near plane
             depth = depth + (1 - acc) * far
         elif background is not None:
             if rendered is None:
-                raise DataError("render_rays: a background value needs values to render (values is None)")
+                raise ValueError("render_rays: a background value needs values to render (values is None)")
             bg = torch.as_tensor(background, device=device).to(dtype)
             try:
                 bg = bg.broadcast_to((*lead, rendered.shape[-1])).reshape(rendered.shape)  # (R, C)
             except RuntimeError as e:
-                raise DataError(
+                raise ValueError(
                     f"render_rays: background of shape {tuple(bg.shape)} does not broadcast to the "
                     f"rendered values' shape {(*lead, rendered.shape[-1])}"
                 ) from e

@@ -3,10 +3,10 @@
 A point ``(x, y, z, ...)`` falls in voxel ``(iz, iy, ix)`` with
 ``ix = floor((x - x_min) / vx)`` (likewise y, z) on the grid of
 ``point_cloud_range = [x_min, y_min, z_min, x_max, y_max, z_max]`` and
-``voxel_size = [vx, vy, vz]``; the grid has ``X = round((x_max - x_min) / vx)``
-cells along x (likewise Y, Z). Points outside ``[min, max)`` on any axis are
-dropped. Coordinates are returned as ``(z, y, x)`` (the spconv order of
-CONVENTIONS.md; the collate function prepends the batch index).
+``voxel_size = [vx, vy, vz]``; the grid has ``X = (x_max - x_min) / vx``
+cells along x (likewise Y, Z), which must be a whole number (:class:`nsmae.structures.Geometry`).
+Points outside ``[min, max)`` on any axis are dropped. Coordinates are returned as ``(z, y, x)`` (the spconv order of
+docs/conventions.md, "Grids"; the collate function prepends the batch index).
 
 Order, so that the result is deterministic and matches mmdetection3d's hard
 voxelisation: voxels come in the order of their FIRST point in the input, and
@@ -34,28 +34,21 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
+from nsmae.structures.geometry import Geometry
 
 __all__ = ["voxel_grid_shape", "voxelize", "voxel_mean"]
 
 
 def voxel_grid_shape(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> tuple[int, int, int]:
-    """The grid size ``(Z, Y, X)`` of ``point_cloud_range`` at ``voxel_size`` (rounded to whole cells)."""
+    """The grid size ``(Z, Y, X)`` of ``point_cloud_range`` at ``voxel_size`` (each extent a whole number of
+    voxels: :class:`nsmae.structures.Geometry`'s one rounding rule)."""
     if len(point_cloud_range) != 6 or len(voxel_size) != 3:
         raise ConfigError(
             f"voxelize: point_cloud_range must have 6 numbers [x_min, y_min, z_min, x_max, y_max, z_max] and "
             f"voxel_size 3 [vx, vy, vz], got {list(point_cloud_range)} and {list(voxel_size)}"
         )
-    shape = []
-    for axis in (2, 1, 0):
-        lo, hi, size = float(point_cloud_range[axis]), float(point_cloud_range[axis + 3]), float(voxel_size[axis])
-        if not size > 0 or not hi > lo:
-            raise ConfigError(
-                f"voxelize: need voxel_size > 0 and max > min on every axis, got range {list(point_cloud_range)} "
-                f"and voxel_size {list(voxel_size)}"
-            )
-        shape.append(max(1, round((hi - lo) / size)))
-    return shape[0], shape[1], shape[2]
+    return Geometry(point_cloud_range, voxel_size).voxel_shape
 
 
 def voxelize(
@@ -79,11 +72,12 @@ def voxelize(
         ``num_points`` (V,) int64 points kept per voxel (1..K).
         ``voxels.sum(1) / num_points[:, None]`` is the mean-VFE feature (see :func:`voxel_mean`).
     """
-    if not isinstance(points, Tensor) or points.dim() != 2 or points.shape[1] < 3:
-        shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
-        raise DataError(f"voxelize: points must be a (P, F >= 3) tensor, got {shape}")
+    if not isinstance(points, Tensor):
+        raise TypeError(f"voxelize: points must be a (P, F >= 3) tensor, got {type(points).__name__}")
+    if points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"voxelize: points must be a (P, F >= 3) tensor, got {tuple(points.shape)}")
     if not points.is_floating_point():
-        raise DataError(f"voxelize: points must be a float tensor, got {points.dtype}")
+        raise TypeError(f"voxelize: points must be a float tensor, got {points.dtype}")
     k = int(max_points_per_voxel)
     if k < 1 or (max_voxels is not None and int(max_voxels) < 1):
         raise ConfigError(f"voxelize: max_points_per_voxel and max_voxels must be >= 1, got {k} and {max_voxels}")

@@ -1,8 +1,8 @@
-"""The data pipeline: TRANSFORMS steps ``results = step(results)`` on one sample dict, and the batch collate.
+"""The data pipeline: TRANSFORMS steps ``results = step(results)`` on one sample dict.
 
 A pipeline is a list of TRANSFORMS configs run in order by :class:`Compose`
-(``MultiModalDataset(pipeline=[...])``); ``multimodal_collate`` (FUNCTIONS)
-makes the batch. Typical order: ``LoadMultiViewImages``, ``LoadPoints``,
+(``MultiModalDataset(pipeline=[...])``); ``multimodal_collate`` (FUNCTIONS,
+:mod:`nsmae.datasets.collate`) makes the batch. Typical order: ``LoadMultiViewImages``, ``LoadPoints``,
 ``LoadMapMasks``, ``ImageAug3D``, ``GlobalRotScaleTrans``, ``RandomFlip3D``,
 ``PointsRangeFilter``, ``ObjectRangeFilter``, ``ObjectNameFilter``,
 ``MakeDepthTargets``, ``Voxelize``, ``NormalizeImages``. Geometric
@@ -62,7 +62,6 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 
 from nsmae.errors import DataError
-from nsmae.pipelines.formatting import multimodal_collate
 from nsmae.pipelines.image_aug import ImageAug3D, NormalizeImages
 from nsmae.pipelines.loading import LoadMapMasks, LoadMultiViewImages, LoadPoints
 from nsmae.pipelines.targets import MakeDepthTargets, project_to_images
@@ -91,19 +90,21 @@ __all__ = [
     "Voxelize",
     "MakeDepthTargets",
     "project_to_images",
-    "multimodal_collate",
 ]
 
 
 @TRANSFORMS.register_module()
 class Compose:
-    """Run steps in order; each is a TRANSFORMS config dict or a callable ``results -> results``."""
+    """Run steps in order; each is a TRANSFORMS config dict or a callable ``results -> results``.
 
-    def __init__(self, transforms: Sequence[Mapping | Callable]):
+    ``context`` (the dataset's ``geometry`` / ``classes``) is handed to each step whose constructor takes it
+    (:meth:`nsmae.registry.Registry.build`)."""
+
+    def __init__(self, transforms: Sequence[Mapping | Callable], context: Mapping | None = None):
         self.transforms = []
         for i, t in enumerate(transforms):
             if isinstance(t, Mapping):
-                t = TRANSFORMS.build(t, path=f"pipeline[{i}]")
+                t = TRANSFORMS.build(t, path=f"pipeline[{i}]", context=context)
             elif not callable(t):
                 raise DataError(f"pipeline[{i}] must be a TRANSFORMS config dict or a callable, got {t!r}")
             self.transforms.append(t)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -11,7 +11,7 @@ import numpy as np
 from nsmae.errors import ConfigError, DataError
 from nsmae.pipelines.transforms_3d import bev_grid_shape, warp_bev_raster
 from nsmae.registry import TRANSFORMS
-from nsmae.structures import MAP_LAYERS
+from nsmae.structures import FROM_CONTEXT, MAP_LAYERS, Geometry
 
 __all__ = [
     "LoadMultiViewImages", "LoadPoints", "LoadMapMasks", "POINT_CLOUD_EXTENSIONS", "point_file_features",
@@ -304,9 +304,9 @@ class LoadMapMasks:
     augmentations (which warp an existing ``gt_masks_bev`` themselves).
 
     Args:
-        bev_range: output grid ``[x_min, y_min, x_max, y_max]`` in metres;
-            None keeps the file's range and resolution.
-        resolution: output cell size in metres (with ``bev_range``).
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the dataset): the output
+            grid is its ``map_range`` at ``map_resolution``; ``geometry=None`` set explicitly in the step's
+            config keeps the file's range and resolution; none handed down and none set: a ConfigError.
         layers: the layers to output, by name, in this order.
     Adds (only when the sample has a map; a sample without one gets no
     ``gt_masks_bev`` at all, never an empty mask):
@@ -315,14 +315,13 @@ class LoadMapMasks:
         ``map_resolution``: its grid.
     """
 
-    def __init__(self, bev_range: Sequence[float] | None = None, resolution: float | None = None,
-                 layers: Sequence[str] = MAP_LAYERS):
-        if (bev_range is None) != (resolution is None):
-            raise ConfigError("LoadMapMasks: give both bev_range and resolution, or neither")
-        if bev_range is not None:
-            bev_grid_shape(bev_range, resolution)  # validates
-        self.bev_range = None if bev_range is None else [float(v) for v in bev_range]
-        self.resolution = None if resolution is None else float(resolution)
+    def __init__(self, geometry: Geometry | Mapping | str | None = FROM_CONTEXT, layers: Sequence[str] = MAP_LAYERS):
+        self.bev_range = self.resolution = None
+        if geometry is not None:
+            geometry = Geometry.build(geometry, "LoadMapMasks (set geometry=None in the step to keep the file's grid)")
+            _ = geometry.map_shape  # validates: a whole number of cells
+            self.bev_range = list(geometry.map_range)
+            self.resolution = geometry.map_resolution
         self.layers = list(layers)
 
     def __call__(self, results: dict) -> dict:

@@ -8,39 +8,15 @@ its depth targets that way).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 
 import numpy as np
 
 from nsmae.errors import ConfigError
-from nsmae.ops.voxelize import voxel_grid_shape
 from nsmae.registry import TRANSFORMS
+from nsmae.structures import FROM_CONTEXT, Geometry, project_to_images
 
 __all__ = ["project_to_images", "MakeDepthTargets"]
-
-
-def project_to_images(xyz: np.ndarray, lidar2img: np.ndarray, img_aug_matrix: np.ndarray | None = None,
-                      lidar_aug_matrix: np.ndarray | None = None) -> np.ndarray:
-    """Pixels and depths of (augmented) lidar points in every camera: (P, 3) -> (N, P, 3) ``(u, v, d)``.
-
-    ``(u, v)`` are OpenCV pixel coordinates of the (augmented) image, integer
-    at pixel centres; ``d`` is the camera-frame z (metres, the depth along the
-    optical axis; <= 0 behind the camera). Computed in float64 as
-    ``img_aug @ persp(lidar2img @ inv(lidar_aug) @ p)``.
-    """
-    p = np.asarray(xyz, dtype=np.float64)
-    if lidar_aug_matrix is not None:
-        inv = np.linalg.inv(np.asarray(lidar_aug_matrix, dtype=np.float64))
-        p = p @ inv[:3, :3].T + inv[:3, 3]
-    l2i = np.asarray(lidar2img, dtype=np.float64)  # (N, 4, 4)
-    cam = np.einsum("nij,pj->npi", l2i[:, :3, :3], p) + l2i[:, None, :3, 3]  # (N, P, 3)
-    d = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = cam[..., :2] / d[..., None]
-    if img_aug_matrix is not None:
-        a = np.asarray(img_aug_matrix, dtype=np.float64)  # (N, 4, 4) acting on (u, v, d, 1)
-        uv = np.einsum("nij,npj->npi", a[:, :2, :2], uv) + a[:, None, :2, 2] * d[..., None] + a[:, None, :2, 3]
-    return np.concatenate([uv, d[..., None]], axis=-1)
 
 
 @TRANSFORMS.register_module()
@@ -58,7 +34,7 @@ class MakeDepthTargets:
     (cell, depth), no loop). ``depth_per_target`` (N, H', W') float32 metres
     (camera z), 0 where ``depth_per_valid`` (N, H', W') bool is False.
 
-    BEV (when ``point_cloud_range`` and ``voxel_size`` are given): the points are
+    BEV (when a ``geometry`` is given, as the dataset hands it down): the points are
     voxelised on that grid (x, y pooled ``bev_downsample`` times); for every
     (y, x) column with an occupied voxel, ``depth_bev_target`` is the distance
     in metres from the top plane ``z_max`` down to the TOP FACE of the highest
@@ -71,28 +47,30 @@ class MakeDepthTargets:
     Args:
         downsample: k, the perspective target's stride in pixels of the final image.
         min_depth, max_depth: perspective depth limits in metres (None: no upper limit).
-        point_cloud_range, voxel_size: the BEV grid (None: no BEV target).
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the dataset): the BEV
+            grid. ``geometry=None`` set explicitly in the step's config: no BEV target; none handed down
+            and none set: a :class:`ConfigError` (a BEV target is never dropped silently).
         bev_downsample: BEV cells per voxel along x and y.
         keyframe_only: use only keyframe points (time lag 0), not earlier sweeps.
     """
 
     def __init__(self, downsample: int = 1, min_depth: float = 0.1, max_depth: float | None = None,
-                 point_cloud_range: Sequence[float] | None = None, voxel_size: Sequence[float] | None = None,
-                 bev_downsample: int = 1, keyframe_only: bool = False):
+                 geometry: Geometry | Mapping | str | None = FROM_CONTEXT, bev_downsample: int = 1,
+                 keyframe_only: bool = False):
         if int(downsample) < 1 or int(bev_downsample) < 1:
             raise ConfigError(f"MakeDepthTargets: downsample and bev_downsample must be >= 1, got {downsample}, "
                               f"{bev_downsample}")
-        if (point_cloud_range is None) != (voxel_size is None):
-            raise ConfigError("MakeDepthTargets: give both point_cloud_range and voxel_size for the BEV target, "
-                              "or neither")
         self.k = int(downsample)
         self.min_depth = float(min_depth)
         self.max_depth = None if max_depth is None else float(max_depth)
-        self.bev = point_cloud_range is not None
+        self.bev = geometry is not None
         if self.bev:
-            self.grid = voxel_grid_shape(point_cloud_range, voxel_size)  # (Z, Y, X), validates
-            self.range = np.asarray(point_cloud_range, dtype=np.float64)
-            self.voxel_size = np.asarray(voxel_size, dtype=np.float64)
+            geometry = Geometry.build(geometry, "MakeDepthTargets (set geometry=None in the step for perspective "
+                                                "targets only)")
+            geometry.bev_shape(bev_downsample)  # the BEV stride must divide the grid
+            self.grid = geometry.voxel_shape  # (Z, Y, X)
+            self.range = np.asarray(geometry.point_cloud_range, dtype=np.float64)
+            self.voxel_size = np.asarray(geometry.voxel_size, dtype=np.float64)
         self.bev_k = int(bev_downsample)
         self.keyframe_only = keyframe_only
 

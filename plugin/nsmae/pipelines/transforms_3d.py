@@ -22,7 +22,7 @@ worker, rank and epoch.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ import torch
 from nsmae.errors import ConfigError, DataError
 from nsmae.ops.voxelize import voxelize
 from nsmae.registry import TRANSFORMS
-from nsmae.structures import wrap_angle
+from nsmae.structures import Geometry, grid_cells, transform_boxes, transform_points
 
 __all__ = [
     "BOX_KEYS",
@@ -61,40 +61,11 @@ def filter_boxes(results: dict, keep: np.ndarray) -> None:
             results[k] = results[k][keep]
 
 
-def transform_points(xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(P, 3) points mapped by a 4x4 matrix (computed in float64, returned in xyz's dtype)."""
-    t = np.asarray(t, dtype=np.float64)
-    return (xyz.astype(np.float64) @ t[:3, :3].T + t[:3, 3]).astype(xyz.dtype, copy=False)
-
-
-def transform_boxes(boxes: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(M, 7 or 9) boxes mapped by a 4x4 similarity of the lidar frame (rotation / flip about z, uniform scale).
-
-    Centre ``T c``; yaw from the mapped heading vector; ``dx, dy`` times the
-    BEV scale ``sqrt(|det T[:2, :2]|)``, ``dz`` times ``|T[2, 2]|``; velocity
-    ``T[:2, :2] v``.
-    """
-    t = np.asarray(t, dtype=np.float64)
-    b = boxes.astype(np.float64).copy()
-    lin = t[:2, :2]
-    scale = math.sqrt(abs(np.linalg.det(lin)))
-    b[:, :3] = b[:, :3] @ t[:3, :3].T + t[:3, 3]
-    heading = np.stack([np.cos(b[:, 6]), np.sin(b[:, 6])], axis=1) @ lin.T
-    b[:, 6] = wrap_angle(np.arctan2(heading[:, 1], heading[:, 0]))
-    b[:, 3:5] *= scale
-    b[:, 5] *= abs(t[2, 2])
-    if b.shape[1] >= 9:
-        b[:, 7:9] = b[:, 7:9] @ lin.T
-    return b.astype(boxes.dtype, copy=False)
-
-
 def bev_grid_shape(bev_range: Sequence[float], resolution: float) -> tuple[int, int]:
-    """``(Y, X)`` cells of ``[x_min, y_min, x_max, y_max]`` at ``resolution`` metres."""
+    """``(Y, X)`` cells of ``[x_min, y_min, x_max, y_max]`` at ``resolution`` metres (whole cells:
+    :func:`nsmae.structures.grid_cells`)."""
     x0, y0, x1, y1 = (float(v) for v in bev_range)
-    if not (x1 > x0 and y1 > y0 and resolution > 0):
-        raise ConfigError(f"BEV grid: need x_min < x_max, y_min < y_max and resolution > 0, got range "
-                          f"{list(bev_range)} at {resolution}")
-    return max(1, round((y1 - y0) / resolution)), max(1, round((x1 - x0) / resolution))
+    return grid_cells(y0, y1, resolution, "BEV grid y"), grid_cells(x0, x1, resolution, "BEV grid x")
 
 
 def warp_bev_raster(raster: np.ndarray, t: np.ndarray, src_range: Sequence[float], src_res: float,
@@ -150,20 +121,18 @@ def apply_lidar_transform(results: dict, t: np.ndarray) -> dict:
     return results
 
 
-def _range6(point_cloud_range: Sequence[float], who: str) -> np.ndarray:
-    r = np.asarray(point_cloud_range, dtype=np.float64)
-    if r.shape != (6,) or not (r[3:] > r[:3]).all():
-        raise ConfigError(f"{who}: point_cloud_range must be [x_min, y_min, z_min, x_max, y_max, z_max] with "
-                          f"min < max, got {list(point_cloud_range)}")
-    return r
+def _range6(geometry: Geometry | Mapping | None, who: str) -> np.ndarray:
+    return np.asarray(Geometry.build(geometry, who).point_cloud_range, dtype=np.float64)
 
 
 @TRANSFORMS.register_module()
 class PointsRangeFilter:
-    """Keep the points with ``min <= (x, y, z) < max`` of ``point_cloud_range``."""
+    """Keep the points with ``min <= (x, y, z) < max`` of the geometry's ``point_cloud_range``.
 
-    def __init__(self, point_cloud_range: Sequence[float]):
-        self.range = _range6(point_cloud_range, "PointsRangeFilter")
+    ``geometry`` is the config's :class:`~nsmae.structures.Geometry`, handed down by the dataset."""
+
+    def __init__(self, geometry: Geometry | Mapping | None = None):
+        self.range = _range6(geometry, "PointsRangeFilter")
 
     def __call__(self, results: dict) -> dict:
         pts = results["points"]
@@ -175,10 +144,12 @@ class PointsRangeFilter:
 
 @TRANSFORMS.register_module()
 class ObjectRangeFilter:
-    """Keep the boxes whose BEV centre lies in ``[x_min, x_max) x [y_min, y_max)`` of ``point_cloud_range``."""
+    """Keep the boxes whose BEV centre lies in ``[x_min, x_max) x [y_min, y_max)`` of the geometry's range.
 
-    def __init__(self, point_cloud_range: Sequence[float]):
-        self.range = _range6(point_cloud_range, "ObjectRangeFilter")
+    ``geometry`` is the config's :class:`~nsmae.structures.Geometry`, handed down by the dataset."""
+
+    def __init__(self, geometry: Geometry | Mapping | None = None):
+        self.range = _range6(geometry, "ObjectRangeFilter")
 
     def __call__(self, results: dict) -> dict:
         if "gt_bboxes_3d" not in results:
@@ -276,7 +247,7 @@ class Voxelize:
     """Hard-voxelise ``points`` with :func:`nsmae.ops.voxelize.voxelize`.
 
     Args:
-        point_cloud_range, voxel_size: the grid (metres).
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the dataset): the grid.
         max_num_points: K, points kept per voxel.
         max_voxels: voxels kept (first-point order); None keeps all.
     Adds (torch tensors): ``voxels`` (V, K, F) zero padded, ``voxel_coords``
@@ -284,12 +255,11 @@ class Voxelize:
     ``num_points`` (V,) int64.
     """
 
-    def __init__(self, point_cloud_range: Sequence[float], voxel_size: Sequence[float], max_num_points: int = 10,
+    def __init__(self, geometry: Geometry | Mapping | None = None, max_num_points: int = 10,
                  max_voxels: int | None = None):
-        self.range = [float(v) for v in _range6(point_cloud_range, "Voxelize")]
-        if len(voxel_size) != 3:
-            raise ConfigError(f"Voxelize: voxel_size must be [vx, vy, vz], got {voxel_size}")
-        self.voxel_size = [float(v) for v in voxel_size]
+        geometry = Geometry.build(geometry, "Voxelize")
+        self.range = list(geometry.point_cloud_range)
+        self.voxel_size = list(geometry.voxel_size)
         self.max_num_points = int(max_num_points)
         self.max_voxels = max_voxels
 

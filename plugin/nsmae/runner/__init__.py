@@ -6,7 +6,7 @@ The contract
   ``dict``s. Give each item a ``sample_idx`` (or ``sample_token``) so that
   errors can name the sample.
 - **Collate** (``FUNCTIONS``, config ``<split>_dataloader.collate_fn``): turns a
-  list of items into one batch ``dict``; :func:`~nsmae.runner.data.default_collate`
+  list of items into one batch ``dict``; :func:`~nsmae.datasets.collate.default_collate`
   stacks equal-shaped tensors / arrays and keeps lists otherwise. The runner
   moves every tensor of the batch (nested in dicts, lists and tuples) to the
   device.

@@ -13,7 +13,10 @@ import sys
 import traceback
 from pathlib import Path
 
+from nsmae.config import Config, parse_cfg_options
 from nsmae.errors import NsmaeError
+from nsmae.runner.dist import destroy_dist
+from nsmae.runner.runner import Runner
 
 
 def _common_args(p: argparse.ArgumentParser) -> None:
@@ -28,8 +31,6 @@ def _common_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load_cfg(args):
-    from nsmae.config import Config, parse_cfg_options
-
     cfg = Config.fromfile(args.config)
     if args.cfg_options:
         cfg.merge_from_dict(parse_cfg_options(args.cfg_options), allow_new_keys=args.allow_new_keys)
@@ -53,8 +54,6 @@ def _run(fn, argv) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     finally:
-        from nsmae.runner.dist import destroy_dist
-
         destroy_dist()
 
 
@@ -66,11 +65,10 @@ def _train(argv) -> None:
                    help="resume from CKPT, or with no value from the work dir's latest checkpoint")
     p.add_argument("--load-from", metavar="CKPT", help="initialise weights from CKPT (sets load_from)")
     p.add_argument("--seed", type=int, help="random seed (sets randomness.seed)")
-    p.add_argument("--deterministic", action="store_true", help="deterministic algorithms (sets randomness.deterministic)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="deterministic algorithms (sets randomness.deterministic)")
     _common_args(p)
     args = p.parse_args(argv)
-
-    from nsmae.runner import Runner
 
     cfg = _load_cfg(args)
     if args.work_dir:
@@ -101,8 +99,6 @@ def _test(argv) -> None:
     p.add_argument("--show-score-thr", type=float, default=0.3, help="score threshold of the drawn predictions")
     _common_args(p)
     args = p.parse_args(argv)
-
-    from nsmae.runner import Runner
 
     cfg = _load_cfg(args)
     Runner(cfg, launcher=args.launcher).test(args.checkpoint, out=args.out, show_dir=args.show_dir,

@@ -1,62 +1,25 @@
-"""Batches: the default collate function, resumable samplers and data loaders.
+"""Data loaders: resumable samplers, per-worker seeds and the loader of a ``<split>_dataloader`` config.
 
 Contract: a dataset item is a ``dict``; the config's ``collate_fn`` (a name in
-``FUNCTIONS``, default ``default_collate``) turns a list of items into the
-batch dict that ``model.loss`` / ``model.predict`` receive.
+``FUNCTIONS``, default ``default_collate``; the collate functions live in
+:mod:`nsmae.datasets.collate`) turns a list of items into the batch dict that
+``model.loss`` / ``model.predict`` receive.
 """
 
 from __future__ import annotations
 
 import math
 import random
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
+from nsmae.datasets.collate import build_collate
 from nsmae.errors import ConfigError, DataError
-from nsmae.registry import DATASETS, FUNCTIONS
+from nsmae.registry import DATASETS
 from nsmae.runner.dist import get_rank, get_world_size
-
-
-@FUNCTIONS.register_module()
-def default_collate(items: Sequence[Mapping]) -> dict:
-    """Collate dict items into a batch dict, key by key.
-
-    Tensors and NumPy arrays of equal shape are stacked along a new first
-    dimension (arrays become tensors); numbers become a tensor; tensors of
-    different shapes (e.g. point clouds) and every other value stay a list
-    with one entry per sample; nested dicts are collated recursively.
-    """
-    if not items:
-        raise DataError("default_collate got an empty list of items")
-    first = items[0]
-    if not isinstance(first, Mapping):
-        raise DataError(f"a dataset item must be a dict, got {type(first).__name__}")
-    keys = list(first)
-    for i, it in enumerate(items[1:], 1):
-        if list(it) != keys and set(it) != set(keys):
-            raise DataError(
-                f"dataset items of one batch have different keys: item 0 has {sorted(keys)}, item {i} has {sorted(it)}"
-            )
-    return {k: _collate_values([it[k] for it in items]) for k in keys}
-
-
-def _collate_values(values: list):
-    v0 = values[0]
-    if isinstance(v0, Mapping):
-        return default_collate(values)
-    if isinstance(v0, np.ndarray) and v0.dtype != object:
-        values = [torch.from_numpy(np.ascontiguousarray(v)) for v in values]
-        v0 = values[0]
-    if isinstance(v0, torch.Tensor):
-        if all(isinstance(v, torch.Tensor) and v.shape == v0.shape and v.dtype == v0.dtype for v in values):
-            return torch.stack(values)
-        return values
-    if isinstance(v0, bool | int | float) and all(type(v) is type(v0) for v in values):
-        return torch.tensor(values)
-    return list(values)
 
 
 class ResumableDistributedSampler(DistributedSampler):
@@ -124,20 +87,22 @@ class WorkerInit:
         _worker_init(worker_id, self.seed + 100_003 * self.epoch)
 
 
-def build_dataset(cfg: Mapping, path: str):
+def build_dataset(cfg: Mapping, path: str, context: Mapping | None = None):
     if cfg is None:
         raise ConfigError(f"{path} is missing: a dataset config dict(type=..., ...) is needed")
-    return DATASETS.build(cfg, path=path)
+    return DATASETS.build(cfg, path=path, context=context)
 
 
-def build_dataloader(cfg: Mapping, *, train: bool, seed: int, path: str) -> DataLoader:
+def build_dataloader(cfg: Mapping, *, train: bool, seed: int, path: str,
+                     context: Mapping | None = None) -> DataLoader:
     """A DataLoader from ``train_dataloader`` / ``val_dataloader`` / ``test_dataloader``.
 
     Keys: ``dataset`` (a DATASETS config), ``batch_size`` (per process),
     ``num_workers``, ``collate_fn`` (a FUNCTIONS config, default
     ``dict(type='default_collate')``), ``shuffle`` (train only, default True),
     ``drop_last`` (train only, default False), ``persistent_workers``,
-    ``pin_memory``.
+    ``pin_memory``. ``context`` (the config's geometry and classes, :func:`nsmae.apis.config_context`) is
+    handed to the dataset.
     """
     cfg = dict(cfg)
     known = {"dataset", "batch_size", "num_workers", "collate_fn", "shuffle", "drop_last", "persistent_workers",
@@ -145,18 +110,10 @@ def build_dataloader(cfg: Mapping, *, train: bool, seed: int, path: str) -> Data
     unknown = set(cfg) - known
     if unknown:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)}; accepted: {sorted(known)}")
-    dataset = build_dataset(cfg.get("dataset"), f"{path}.dataset")
+    dataset = build_dataset(cfg.get("dataset"), f"{path}.dataset", context)
     if len(dataset) == 0:
         raise DataError(f"{path}.dataset is empty ({type(dataset).__name__} has no samples)")
-    collate_cfg = cfg.get("collate_fn") or {"type": "default_collate"}
-    collate_name = collate_cfg.get("type") if isinstance(collate_cfg, Mapping) else collate_cfg
-    collate = FUNCTIONS.get(collate_name) if isinstance(collate_name, str) else collate_name
-    if collate is None:
-        FUNCTIONS.build(collate_cfg, path=f"{path}.collate_fn")  # raises the registry's helpful error
-    if isinstance(collate_cfg, Mapping) and len(collate_cfg) > 1:
-        import functools
-
-        collate = functools.partial(collate, **{k: v for k, v in collate_cfg.items() if k != "type"})
+    collate = build_collate(cfg.get("collate_fn"), f"{path}.collate_fn")
     batch_size = int(cfg.get("batch_size", 1))
     num_workers = int(cfg.get("num_workers", 0))
     if train:

@@ -60,7 +60,8 @@ def build_optimizer(model: nn.Module, cfg: Mapping) -> torch.optim.Optimizer:
         groups = [{"params": params}]
     else:
         wd = opt_cfg.get("weight_decay", 0.0)
-        norm_params = {id(p) for m in model.modules() if isinstance(m, _NORM_TYPES) for p in m.parameters(recurse=False)}
+        norm_params = {id(p) for m in model.modules() if isinstance(m, _NORM_TYPES)
+                       for p in m.parameters(recurse=False)}
         decay, no_norm, no_bias = [], [], []
         for name, p in model.named_parameters():
             if not p.requires_grad:

@@ -23,10 +23,11 @@ from torch import nn
 from tqdm import tqdm
 
 from nsmae import register_all_modules
+from nsmae.apis.builders import build_metrics, build_model, check_classes, config_context
 from nsmae.config import Config
 from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
 from nsmae.fileio import atomic_write_json, json_safe
-from nsmae.registry import HOOKS, METRICS, MODELS
+from nsmae.registry import HOOKS
 from nsmae.runner import dist
 from nsmae.runner.checkpoint import (
     atomic_link_or_copy,
@@ -42,6 +43,7 @@ from nsmae.runner.hooks import Hook
 from nsmae.runner.logger import RunLogger
 from nsmae.runner.optim import build_optimizer, build_scheduler
 from nsmae.structures import CLASSES
+from nsmae.visualization.detections import detection_record, save_detections
 
 _LESS_IS_BETTER = re.compile(r"(loss|err|rmse|absrel|mae|mse|ate|ase|aoe|ave|aae)", re.IGNORECASE)
 
@@ -133,7 +135,7 @@ class Runner:
     def _build_model(self) -> nn.Module:
         if "model" not in self.cfg:
             raise ConfigError(f"{self.cfg.filename}: the config has no 'model' dict")
-        model = MODELS.build(self.cfg.model, path="model")
+        model = build_model(self.cfg)
         for method in ("loss", "predict"):
             if not callable(getattr(model, method, None)):
                 raise ConfigError(
@@ -156,11 +158,15 @@ class Runner:
             getattr(h, name)(self, *args)
 
     def _build_evaluators(self, key: str) -> list:
-        cfg = self.cfg.get(key)
-        if cfg is None:
-            return []
-        cfgs = cfg if isinstance(cfg, list | tuple) else [cfg]
-        return [METRICS.build(c, path=f"{key}[{i}]" if len(cfgs) > 1 else key) for i, c in enumerate(cfgs)]
+        return build_metrics(self.cfg, key)
+
+    def _check_classes(self, loader, other_loader, evaluators: list) -> None:
+        """Refuse a dataset, model and metrics whose class lists differ (labels index the list)."""
+        parts = {"model": self.model, "the dataset": loader.dataset}
+        if other_loader is not None:
+            parts["the validation dataset"] = other_loader.dataset
+        parts.update({type(m).__name__: m for m in evaluators})
+        check_classes(**parts)
 
     def _setup_amp(self) -> None:
         amp = dict(self.cfg.get("amp") or {})
@@ -240,7 +246,9 @@ class Runner:
 
         if "train_dataloader" not in cfg:
             raise ConfigError("the config has no train_dataloader")
-        self.train_loader = build_dataloader(cfg.train_dataloader, train=True, seed=self.seed, path="train_dataloader")
+        ctx = config_context(cfg)
+        self.train_loader = build_dataloader(cfg.train_dataloader, train=True, seed=self.seed, path="train_dataloader",
+                                             context=ctx)
         # The loader draws its base seed from its own generator, never from the
         # global RNG, so a resumed run's dropout / masking draws match.
         self.loader_gen = torch.Generator()
@@ -248,7 +256,9 @@ class Runner:
         self.val_loader = None
         self.evaluators = self._build_evaluators("val_evaluator")
         if cfg.get("val_dataloader") is not None and self.evaluators:
-            self.val_loader = build_dataloader(cfg.val_dataloader, train=False, seed=self.seed, path="val_dataloader")
+            self.val_loader = build_dataloader(cfg.val_dataloader, train=False, seed=self.seed, path="val_dataloader",
+                                               context=ctx)
+        self._check_classes(self.train_loader, self.val_loader, self.evaluators)
         self.bpe = batches_per_epoch(self.train_loader)
         self.total_iters = self.max_iters if not self.by_epoch else self.max_epochs * self.bpe
 
@@ -534,11 +544,13 @@ class Runner:
 
     # ------------------------------------------------------------- evaluate
     @torch.no_grad()
-    def evaluate(self, loader, evaluators: list, collect: bool = False,
-                 on_batch=None) -> tuple[dict[str, float], list]:
+    def evaluate(self, loader, evaluators: list, collect: bool = False, on_batch=None,
+                 formats_out: str | os.PathLike | None = None) -> tuple[dict[str, float], list]:
         """Run ``predict`` over ``loader``; gather metric results over ranks; returns (metrics, predictions).
 
-        ``on_batch(batch, predictions)``, when given, is called after every batch (e.g. to draw it).
+        ``on_batch(batch, predictions)``, when given, is called after every batch (e.g. to draw it). With
+        ``formats_out``, each metric writes its benchmark's own files beside it from the gathered results
+        (``format_results``: the nuScenes submission, KITTI label files), on the main rank.
         """
         self.model.eval()
         for m in evaluators:
@@ -563,6 +575,10 @@ class Runner:
             gathered = [r for part in dist.all_gather_object(m.results) for r in part]
             result = m.evaluate(gathered) if dist.is_main_process() else None
             metrics.update(dist.broadcast_object(result))
+            if formats_out is not None and dist.is_main_process():
+                note = m.format_results(gathered, formats_out)
+                if note:
+                    print(note)
         if collect:
             predictions = [p for part in dist.all_gather_object(predictions) for p in part]
         self.model.train()
@@ -634,9 +650,10 @@ class Runner:
              show_dir: str | os.PathLike | None = None, show_score_thr: float = 0.3) -> dict[str, float]:
         """Evaluate ``checkpoint`` on ``test_dataloader`` (or ``val_dataloader``); optionally write results.
 
-        ``out`` (JSON) gets the metrics and the per-sample predictions (dense maps left out); beside it, in
-        the official formats, ``<stem>_nusc.json`` (the nuScenes submission) when the model emits nuScenes
-        boxes and ``<stem>_kitti/<sample>.txt`` (KITTI labels) when it emits KITTI annotations.
+        ``out`` (JSON) gets the metrics and the per-sample predictions (dense maps left out); beside it, the
+        evaluators write the official formats of the predictions (``format_results``): ``<stem>_nusc.json``
+        (the nuScenes submission) with a NuScenesMetric, ``<stem>_kitti/<sample>.txt`` (KITTI labels) with a
+        KittiMetric.
         ``show_dir`` gets one PNG per sample with the predicted (score >= ``show_score_thr``) and GT boxes
         on the cameras and in BEV.
         """
@@ -650,11 +667,11 @@ class Runner:
             raise ConfigError("the config has neither test_dataloader nor val_dataloader")
         ev_key = "test_evaluator" if self.cfg.get("test_evaluator") is not None else "val_evaluator"
         evaluators = self._build_evaluators(ev_key)
-        loader = build_dataloader(self.cfg[key], train=False, seed=self.seed, path=key)
+        loader = build_dataloader(self.cfg[key], train=False, seed=self.seed, path=key,
+                                  context=config_context(self.cfg))
+        self._check_classes(loader, None, evaluators)
         on_batch = None
         if show_dir is not None:
-            from nsmae.visualization.detections import detection_record, save_detections
-
             classes = getattr(self.model, "classes", None) or CLASSES
             shown = [0]
 
@@ -665,7 +682,8 @@ class Runner:
                     rec = detection_record(batch, preds, i, classes, show_score_thr)
                     save_detections(rec, Path(show_dir) / f"{_safe_name(rec['name'])}.png")
                     shown[0] += 1
-        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None, on_batch=on_batch)
+        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None, on_batch=on_batch,
+                                             formats_out=out)
         if show_dir is not None and dist.is_main_process():
             print(f"{shown[0]} detection images written to {show_dir}")
         if dist.is_main_process():
@@ -676,7 +694,6 @@ class Runner:
             if out is not None:
                 atomic_write_json(out, {"checkpoint": str(checkpoint), "metrics": metrics, "predictions": predictions})
                 print(f"results written to {out}")
-                _write_official_formats(Path(out), predictions)
         self.logger.close()
         return metrics
 
@@ -705,27 +722,3 @@ def _light_prediction(pred, batch: dict, i: int):
 
 def _safe_name(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name))[:120] or "sample"
-
-
-def _write_official_formats(out: Path, predictions: list) -> None:
-    """nuScenes submission JSON and KITTI label files beside ``out`` (when the predictions carry them)."""
-    dicts = [p for p in predictions if isinstance(p, dict)]
-    if any("nusc_boxes" in p for p in dicts):
-        results = {}
-        for p in dicts:
-            if "nusc_boxes" in p:
-                results[str(p.get("sample_token"))] = p["nusc_boxes"]
-        path = out.with_name(out.stem + "_nusc.json")
-        atomic_write_json(path, {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False,
-                                          "use_map": False, "use_external": False}, "results": results})
-        print(f"nuScenes submission ({len(results)} samples) written to {path}")
-    if any("kitti_anno" in p for p in dicts):
-        from nsmae.evaluation.kitti import write_kitti_label
-
-        folder = out.with_name(out.stem + "_kitti")
-        folder.mkdir(parents=True, exist_ok=True)
-        for p in dicts:
-            if "kitti_anno" in p:
-                write_kitti_label(folder / f"{_safe_name(p.get('sample_token', p.get('sample_idx')))}.txt",
-                                  p["kitti_anno"])
-        print(f"KITTI labels written to {folder}/")

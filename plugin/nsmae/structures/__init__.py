@@ -1,4 +1,4 @@
-"""The conventions every part of nsmae shares, stated once (see docs/dataset_format.md).
+"""The ground floor: the conventions every part of nsmae shares, stated once (docs/conventions.md states them in full).
 
 Frames: the lidar frame is x forward, y left, z up, in metres; every 3D
 quantity of a sample (points, boxes, voxels, BEV grids) is in that sample's
@@ -22,49 +22,60 @@ and columns along x, origin at ``(x_min, y_min)``. Depth bins
 
 Masks: 1 (True) = masked out / hidden from the encoder; 0 = visible. Validity
 masks of targets are named ``*_valid`` and mean "this target exists".
+
+Every layer may import from here; this package imports nothing of nsmae but :mod:`nsmae.errors` and
+:mod:`nsmae.fileio`.
 """
 
-import math
-
-import numpy as np
-
-#: The ten nuScenes detection classes; a box's label is its index here.
-CLASSES = (
-    "car", "truck", "construction_vehicle", "bus", "trailer",
-    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
+from nsmae.structures.arrays import to_numpy
+from nsmae.structures.boxes import box_corners, points_in_boxes, transform_boxes, transform_points, wrap_angle
+from nsmae.structures.classes import (
+    ATTRIBUTES,
+    CLASSES,
+    DEFAULT_ATTRIBUTE,
+    KITTI_CLASSES,
+    MAP_LAYERS,
+    NUSCENES_CAMERAS,
+    check_same_classes,
+    require_classes,
 )
-#: The six nuScenes BEV map layers, in channel order.
-MAP_LAYERS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
-#: nuScenes attribute names; "" where none applies (barrier, traffic_cone).
-ATTRIBUTES = (
-    "vehicle.moving", "vehicle.parked", "vehicle.stopped",
-    "cycle.with_rider", "cycle.without_rider",
-    "pedestrian.moving", "pedestrian.standing", "pedestrian.sitting_lying_down",
+from nsmae.structures.geometry import FROM_CONTEXT, Geometry, grid_cells
+from nsmae.structures.kitti import (
+    check_kitti_anno,
+    empty_kitti_anno,
+    kitti_anno_from_info,
+    kitti_camera_geometry,
+    kitti_camera_to_lidar_boxes,
+    kitti_to_nsmae_boxes,
+    lidar_boxes_to_kitti_anno,
+    lidar_to_kitti_camera_boxes,
+    nsmae_to_kitti_boxes,
+    read_kitti_label,
+    write_kitti_label,
 )
-#: KITTI classes.
-KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
-#: The nuScenes camera rig, in the order cameras are stacked (N axis).
-NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+from nsmae.structures.nuscenes import (
+    default_attributes,
+    global_boxes_to_lidar,
+    lidar_boxes_to_global,
+    lidar_boxes_to_nusc,
+    nusc_gt_boxes,
+    quaternion_to_rotmat,
+    rotmat_to_quaternion,
+)
+from nsmae.structures.sample import camera_block, pose_block, project_to_images
 
-
-def box_corners(boxes):
-    """Corners (M, 8, 3) of (M, >= 7) boxes ``(x, y, z, dx, dy, dz, yaw)`` (NumPy, float64).
-
-    Corners 0-3 are the bottom face counter-clockwise, 4-7 the top face above them; corners 0 and 1 are at
-    the front (+dx / 2 along the heading).
-    """
-    boxes = np.asarray(boxes, np.float64).reshape(-1, np.asarray(boxes).shape[-1] if np.asarray(boxes).size else 7)
-    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
-    sy = np.array([-1, 1, 1, -1, -1, 1, 1, -1]) * 0.5
-    sz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * 0.5
-    lx, ly, lz = boxes[:, 3:4] * sx, boxes[:, 4:5] * sy, boxes[:, 5:6] * sz  # (M, 8) each
-    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])
-    return np.stack([boxes[:, 0:1] + c * lx - s * ly, boxes[:, 1:2] + s * lx + c * ly, boxes[:, 2:3] + lz], axis=-1)
-
-
-def wrap_angle(yaw):
-    """Wrap angles (float, NumPy array or tensor) to [-pi, pi)."""
-    return (yaw + math.pi) % (2 * math.pi) - math.pi
-
-
-__all__ = ["CLASSES", "MAP_LAYERS", "ATTRIBUTES", "KITTI_CLASSES", "NUSCENES_CAMERAS", "box_corners", "wrap_angle"]
+__all__ = [
+    "CLASSES", "MAP_LAYERS", "ATTRIBUTES", "DEFAULT_ATTRIBUTE", "KITTI_CLASSES", "NUSCENES_CAMERAS",
+    "check_same_classes", "require_classes", "box_corners", "wrap_angle", "transform_points", "transform_boxes",
+    "points_in_boxes",
+    "to_numpy", "Geometry", "grid_cells", "FROM_CONTEXT",
+    # nuScenes boxes (structures/nuscenes.py)
+    "rotmat_to_quaternion", "quaternion_to_rotmat", "lidar_boxes_to_global", "global_boxes_to_lidar",
+    "default_attributes", "lidar_boxes_to_nusc", "nusc_gt_boxes",
+    # KITTI labels and boxes (structures/kitti.py)
+    "read_kitti_label", "write_kitti_label", "check_kitti_anno", "empty_kitti_anno", "kitti_to_nsmae_boxes",
+    "nsmae_to_kitti_boxes", "lidar_to_kitti_camera_boxes", "kitti_camera_to_lidar_boxes", "lidar_boxes_to_kitti_anno",
+    "kitti_camera_geometry", "kitti_anno_from_info",
+    # the raw sample's camera and pose blocks (structures/sample.py)
+    "camera_block", "project_to_images", "pose_block",
+]

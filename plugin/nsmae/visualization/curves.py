@@ -5,14 +5,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from collections import defaultdict
 from pathlib import Path
 
+from matplotlib.figure import Figure
+
 from nsmae.errors import DataError
 from nsmae.fileio import atomic_open
-from nsmae.registry import HOOKS
-from nsmae.runner.hooks import Hook
 
 _SKIP = {"mode", "epoch", "inner_iter", "step", "time", "lr"}
 
@@ -65,11 +64,6 @@ def headline_val_keys(keys: list[str], limit: int = 12) -> list[str]:
 
 def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
     """Plot every training loss term (log scale where positive) and the headline validation metrics to a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     series = read_log_json(work_dir)
     train = {k: v for k, v in series.get("train", {}).items() if k.startswith("loss") or k.endswith("_err")}
     val = series.get("val", {})
@@ -79,7 +73,8 @@ def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | N
         raise DataError(f"{work_dir}: the logs hold no loss terms or metrics to plot")
     cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    fig = Figure(figsize=(4.2 * cols, 3.0 * rows))  # no pyplot: no global state, no backend switch
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, (mode, key, pts) in zip(axes.flat, panels):
         steps, values = zip(*pts)
         ax.plot(steps, values, marker="o" if mode == "val" or len(pts) < 30 else None, ms=3,
@@ -99,40 +94,5 @@ def plot_learning_curves(work_dir: str | os.PathLike, out: str | os.PathLike | N
     out = Path(out) if out else Path(work_dir) / "learning_curves.png"
     with atomic_open(out, "wb") as f:
         fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    fig.clear()
     return out
-
-
-@HOOKS.register_module()
-class LearningCurveHook(Hook):
-    """Writes ``learning_curves.png`` in the work dir after every ``interval`` epochs, at most once per
-    ``min_interval_s`` seconds, and at the end.
-
-    The time bound matters for short epochs: a fine-tune on 1 % of the labels has one batch per epoch, and
-    re-plotting the whole log after every iteration made an iteration 3.5 s instead of 1.4 s.
-    """
-
-    priority = 90
-
-    def __init__(self, interval: int = 1, min_interval_s: float = 60.0):
-        self.interval = interval
-        self.min_interval_s = float(min_interval_s)
-        self._last = None
-
-    def _plot(self, runner) -> None:
-        from nsmae.runner.dist import is_main_process
-
-        if is_main_process():
-            try:
-                plot_learning_curves(runner.work_dir)
-            except DataError:
-                pass  # nothing logged yet
-
-    def after_train_epoch(self, runner) -> None:
-        now = time.monotonic()
-        if runner.epoch % self.interval == 0 and (self._last is None or now - self._last >= self.min_interval_s):
-            self._last = now
-            self._plot(runner)
-
-    def after_run(self, runner) -> None:
-        self._plot(runner)

@@ -15,17 +15,20 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
-
-from nsmae.fileio import atomic_open  # noqa: E402
-from nsmae.pipelines.targets import project_to_images  # noqa: E402
-from nsmae.pipelines.transforms_3d import transform_boxes, transform_points  # noqa: E402
-from nsmae.structures import CLASSES, MAP_LAYERS, box_corners  # noqa: E402
+from nsmae.fileio import atomic_open
+from nsmae.structures import (
+    CLASSES,
+    MAP_LAYERS,
+    box_corners,
+    project_to_images,
+    to_numpy,
+    transform_boxes,
+    transform_points,
+)
 
 __all__ = ["box_corners", "detection_record", "plot_detections", "save_detections"]
 
@@ -36,40 +39,34 @@ _LAYER_COLOURS = {"drivable_area": (0.55, 0.55, 0.55), "ped_crossing": (0.9, 0.6
                   "stop_line": (0.9, 0.1, 0.1), "carpark_area": (0.6, 0.3, 0.8), "divider": (1.0, 0.9, 0.0)}
 
 
-def _np(x, dtype=np.float64) -> np.ndarray:
-    if torch.is_tensor(x):
-        x = x.detach().cpu().float().numpy() if x.is_floating_point() else x.detach().cpu().numpy()
-    return np.asarray(x).astype(dtype, copy=False)
-
-
 def detection_record(batch: Mapping, predictions: Sequence[Mapping], i: int, classes: Sequence[str] = CLASSES,
                      score_thr: float = 0.3) -> dict:
     """What :func:`plot_detections` draws for sample ``i`` of an evaluation batch, as NumPy arrays."""
-    aug = _np(batch["lidar_aug_matrix"][i]) if "lidar_aug_matrix" in batch else np.eye(4)
+    aug = to_numpy(batch["lidar_aug_matrix"][i]) if "lidar_aug_matrix" in batch else np.eye(4)
     inv = np.linalg.inv(aug)
     rec: dict = {"name": str(batch["sample_token"][i]) if "sample_token" in batch else str(i), "classes": list(classes)}
     if "points" in batch:
-        rec["points"] = transform_points(_np(batch["points"][i])[:, :3], inv)
+        rec["points"] = transform_points(to_numpy(batch["points"][i])[:, :3], inv)
     if "gt_bboxes_3d" in batch:
-        gt = _np(batch["gt_bboxes_3d"][i])
+        gt = to_numpy(batch["gt_bboxes_3d"][i])
         rec["gt_boxes"] = transform_boxes(gt, inv) if len(gt) else gt.reshape(0, max(gt.shape[-1:] or [9]))
-        rec["gt_labels"] = _np(batch["gt_labels_3d"][i], np.int64)
+        rec["gt_labels"] = to_numpy(batch["gt_labels_3d"][i], np.int64)
     pred = predictions[i]
     if "boxes_3d" in pred:
-        keep = _np(pred["scores_3d"]) >= score_thr
-        rec["pred_boxes"] = _np(pred["boxes_3d"])[keep]
-        rec["pred_scores"] = _np(pred["scores_3d"])[keep]
-        rec["pred_labels"] = _np(pred["labels_3d"], np.int64)[keep]
+        keep = to_numpy(pred["scores_3d"]) >= score_thr
+        rec["pred_boxes"] = to_numpy(pred["boxes_3d"])[keep]
+        rec["pred_scores"] = to_numpy(pred["scores_3d"])[keep]
+        rec["pred_labels"] = to_numpy(pred["labels_3d"], np.int64)[keep]
     if "masks_bev" in pred:
-        rec["masks_bev"] = _np(pred["masks_bev"])
+        rec["masks_bev"] = to_numpy(pred["masks_bev"])
     if "img" in batch:
         img = batch["img"][i]  # (N, 3, H, W), normalised
-        mean = _np(batch["img_norm_mean"][i]) if "img_norm_mean" in batch else np.zeros(3)
-        std = _np(batch["img_norm_std"][i]) if "img_norm_std" in batch else np.ones(3)
+        mean = to_numpy(batch["img_norm_mean"][i]) if "img_norm_mean" in batch else np.zeros(3)
+        std = to_numpy(batch["img_norm_std"][i]) if "img_norm_std" in batch else np.ones(3)
         scale = 255.0 if mean.max() > 1 else 1.0
-        rec["images"] = np.clip((_np(img).transpose(0, 2, 3, 1) * std + mean) / scale, 0, 1)
-        rec["lidar2img"] = _np(batch["lidar2img"][i])
-        rec["img_aug_matrix"] = _np(batch["img_aug_matrix"][i]) if "img_aug_matrix" in batch else None
+        rec["images"] = np.clip((to_numpy(img).transpose(0, 2, 3, 1) * std + mean) / scale, 0, 1)
+        rec["lidar2img"] = to_numpy(batch["lidar2img"][i])
+        rec["img_aug_matrix"] = to_numpy(batch["img_aug_matrix"][i]) if "img_aug_matrix" in batch else None
         rec["cam_names"] = list(batch["cam_names"][i]) if "cam_names" in batch else [str(n) for n in range(len(img))]
     return rec
 
@@ -87,11 +84,12 @@ def _draw_boxes_on_camera(ax, boxes, colours, lidar2img, img_aug, dashed: bool) 
 
 
 def _class_colours(labels: np.ndarray) -> np.ndarray:
-    return plt.get_cmap("tab10")(np.asarray(labels) % 10)
+    return matplotlib.colormaps["tab10"](np.asarray(labels) % 10)
 
 
-def plot_detections(rec: Mapping, extent: float | None = None):
-    """A matplotlib figure: the cameras (if any) and the BEV with GT (green, dashed) and predictions."""
+def plot_detections(rec: Mapping, extent: float | None = None) -> Figure:
+    """A matplotlib figure (no pyplot state): the cameras (if any) and the BEV with GT (green, dashed) and
+    predictions."""
     n = len(rec.get("images", []))
     gt = rec.get("gt_boxes", np.zeros((0, 9)))
     pred = rec.get("pred_boxes", np.zeros((0, 9)))
@@ -107,7 +105,7 @@ def plot_detections(rec: Mapping, extent: float | None = None):
     cam_w = 4.5
     cam_h = cam_w * h / w
     bev_w = max(rows * cam_h, 6.0)
-    fig = plt.figure(figsize=(cols * cam_w + bev_w + 0.8, max(rows * cam_h, bev_w) + 1.0))
+    fig = Figure(figsize=(cols * cam_w + bev_w + 0.8, max(rows * cam_h, bev_w) + 1.0))
     outer = fig.add_gridspec(1, 2 if n else 1, width_ratios=[cols * cam_w, bev_w] if n else [1], wspace=0.05,
                              left=0.02, right=0.98, top=0.92, bottom=0.06)
     if n:
@@ -148,7 +146,7 @@ def plot_detections(rec: Mapping, extent: float | None = None):
                 ax.text(b[0], b[1], f"{s:.2f}", fontsize=5, ha="center", va="center")
     ax.plot([], [], "--", color=_GT_COLOUR, label="ground truth")
     for c in sorted(set(labels.tolist())):
-        ax.plot([], [], "-", color=plt.get_cmap("tab10")(c % 10), label=f"pred {classes[c]}")
+        ax.plot([], [], "-", color=matplotlib.colormaps["tab10"](c % 10), label=f"pred {classes[c]}")
     ax.set_xlim(-extent, extent)
     ax.set_ylim(-extent, extent)
     ax.set_aspect("equal")
@@ -167,5 +165,5 @@ def save_detections(rec: Mapping, path: str | os.PathLike, extent: float | None 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=dpi)
-    plt.close(fig)
+    fig.clear()
     return path

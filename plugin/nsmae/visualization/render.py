@@ -1,7 +1,8 @@
 """What a pre-trained NS-MAE model renders, drawn as the paper's figures.
 
-Three figures of one sample, made from :meth:`NSMAEPretrainer.render` on the
-(masked) inputs of a dataset item:
+Three figures of one sample, drawn from its *record* (the plain dict of NumPy arrays that
+:func:`nsmae.apis.inference.collect_render` makes of :meth:`NSMAEPretrainer.render` on the (masked)
+inputs of a dataset item; keys listed there):
 
 - :func:`plot_render_cameras` (the paper's Fig. 4): per camera the masked input,
   the rendered colour, the colour target, the rendered perspective depth and the
@@ -14,12 +15,10 @@ Three figures of one sample, made from :meth:`NSMAEPretrainer.render` on the
   product T(t) sigma(t) along a few perspective rays that have a lidar target,
   with the target depth marked.
 
-The torch side (:func:`load_pretrainer`, :func:`load_sample_batch`,
-:func:`collect_render`) reduces one sample to a plain dict of NumPy arrays (the
-*record*, keys listed in :func:`collect_render`); the plotting functions read
-only that record and return a ``matplotlib.figure.Figure`` (no pyplot state), which
-:func:`save_figure` writes atomically. :func:`visualize_render` does all of it
-(the ``data_tools/visualize_render.py`` command line).
+The plotting functions read only the record and return a ``matplotlib.figure.Figure`` (no pyplot
+state, no backend switch), which :func:`save_figure` writes atomically. Loading a model and a batch
+and rendering it is :mod:`nsmae.apis.inference` (:func:`~nsmae.apis.inference.visualize_render` does
+all of it, the ``data_tools/visualize_render.py`` command line).
 
 Conventions: BEV maps are (Y, X), rows along y, columns along x, cell (0, 0) at
 (x_min, y_min), drawn with x to the right and y up; perspective depth is camera
@@ -32,31 +31,20 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
+import matplotlib
 import numpy as np
-import torch
-import torch.nn.functional as F
+from matplotlib.figure import Figure
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import DataError
 from nsmae.fileio import atomic_open
 
-if TYPE_CHECKING:  # pragma: no cover
-    from matplotlib.figure import Figure
-
-    from nsmae.config import Config
-    from nsmae.models.pretrainers.nsmae import NSMAEPretrainer
-
 __all__ = [
-    "load_pretrainer",
-    "load_sample_batch",
-    "collect_render",
     "plot_render_cameras",
     "plot_render_bev",
     "plot_rays",
     "pick_rays",
     "save_figure",
-    "visualize_render",
 ]
 
 _DEPTH_CMAP = "turbo"
@@ -64,251 +52,11 @@ _HEIGHT_CMAP = "viridis"
 _MISSING = (0.12, 0.12, 0.12)  # background of pixels / cells without a target
 
 
-# --------------------------------------------------------------------------- torch side
-
-
-def _load_config(config: str | os.PathLike | Config, cfg_options: Sequence[str] | Mapping | None) -> Config:
-    from nsmae.config import Config, parse_cfg_options
-
-    cfg = config if isinstance(config, Config) else Config.fromfile(config)
-    if cfg_options:
-        opts = parse_cfg_options(cfg_options) if not isinstance(cfg_options, Mapping) else dict(cfg_options)
-        cfg.merge_from_dict(opts)
-    return cfg
-
-
-def load_pretrainer(
-    config: str | os.PathLike | Config,
-    checkpoint: str | os.PathLike | None,
-    cfg_options: Sequence[str] | Mapping | None = None,
-    device: str | torch.device = "cpu",
-) -> tuple[NSMAEPretrainer, Config]:
-    """Build a config's ``NSMAEPretrainer`` and load ``checkpoint`` into it (strict: every key must fit).
-
-    Args:
-        config: a config file (or a loaded :class:`~nsmae.config.Config`) whose ``model`` is an
-            ``NSMAEPretrainer``.
-        checkpoint: a checkpoint of that model (a runner ``epoch_N.pth`` / ``best_*.pth``), or None
-            to keep the fresh initialisation.
-        cfg_options: ``--cfg-options`` style ``['a.b=1', ...]`` overrides (or their parsed dict).
-        device: where the model lives.
-
-    Returns:
-        ``(model in eval mode, the merged config)``. A config whose model is not an NSMAEPretrainer is a
-        :class:`ConfigError`; a missing, unreadable or mismatching checkpoint a ``CheckpointError``.
-    """
-    from nsmae import register_all_modules
-    from nsmae.models.pretrainers.nsmae import NSMAEPretrainer
-    from nsmae.registry import MODELS
-    from nsmae.runner.checkpoint import load_weights
-
-    register_all_modules()
-    cfg = _load_config(config, cfg_options)
-    where = cfg.filename or "<config>"
-    model_cfg = cfg.get("model")
-    if not isinstance(model_cfg, Mapping) or "type" not in model_cfg:
-        raise ConfigError(f"{where}: no model dict(type=...) to build; the render visualiser needs an NSMAEPretrainer")
-    cls = MODELS.get(model_cfg["type"]) if isinstance(model_cfg["type"], str) else model_cfg["type"]
-    if not (isinstance(cls, type) and issubclass(cls, NSMAEPretrainer)):
-        raise ConfigError(
-            f"{where}: model.type is {model_cfg['type']!r}, not an NSMAEPretrainer; the render visualiser draws "
-            f"what a pre-training config's render heads produce (e.g. configs/nsmae/*_pretrain_*.py)"
-        )
-    model = MODELS.build(model_cfg, path="model").to(device)
-    if checkpoint is not None:
-        load_weights(model, checkpoint, strict=True)
-    return model.eval(), cfg
-
-
-def load_sample_batch(cfg: Config, index: int = 0, split: str = "val") -> dict:
-    """The batch (of one sample) that the ``<split>_dataloader`` would give for dataset item ``index``.
-
-    The dataset, its pipeline and the collate function come from the config's
-    ``train_dataloader`` / ``val_dataloader`` (train items go through the train-time augmentations).
-    """
-    from nsmae.registry import FUNCTIONS
-    from nsmae.runner.data import build_dataset
-
-    if split not in ("train", "val", "test"):
-        raise ConfigError(f"split must be 'train', 'val' or 'test', got {split!r}")
-    key = f"{split}_dataloader"
-    loader_cfg = cfg.get(key)
-    if not isinstance(loader_cfg, Mapping) or "dataset" not in loader_cfg:
-        raise ConfigError(f"{cfg.filename or '<config>'}: no {key}.dataset to take the sample from")
-    dataset = build_dataset(loader_cfg["dataset"], f"{key}.dataset")
-    if not -len(dataset) <= index < len(dataset):
-        raise DataError(f"{key}.dataset has {len(dataset)} samples; index {index} is out of range")
-    collate_cfg = loader_cfg.get("collate_fn") or {"type": "default_collate"}
-    name = collate_cfg.get("type") if isinstance(collate_cfg, Mapping) else collate_cfg
-    collate = FUNCTIONS.get(name) if isinstance(name, str) else name
-    if collate is None:
-        FUNCTIONS.build(collate_cfg, path=f"{key}.collate_fn")  # raises the registry's helpful error
-    extra = {k: v for k, v in collate_cfg.items() if k != "type"} if isinstance(collate_cfg, Mapping) else {}
-    return collate([dataset[index % len(dataset)]], **extra)
-
-
-def _to_device(obj: Any, device: torch.device) -> Any:
-    if isinstance(obj, torch.Tensor):
-        return obj.to(device)
-    if isinstance(obj, Mapping):
-        return {k: _to_device(v, device) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return type(obj)(_to_device(v, device) for v in obj)
-    return obj
-
-
-def _np(x: torch.Tensor) -> np.ndarray:
-    return x.detach().float().cpu().numpy()
-
-
-def _footprint(mask: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(N, h, w) 0/1 map -> (N, H', W'): the fraction of each render pixel's footprint it covers."""
-    m = mask.float().unsqueeze(1)  # (N, 1, h, w)
-    h, w = m.shape[-2:]
-    if h % size[0] == 0 and w % size[1] == 0:
-        return F.avg_pool2d(m, (h // size[0], w // size[1]))[:, 0]
-    if size[0] % h == 0 and size[1] % w == 0:
-        return F.interpolate(m, size=size, mode="nearest")[:, 0]
-    return F.interpolate(m, size=size, mode="area")[:, 0]
-
-
-@torch.no_grad()
-def collect_render(
-    model: NSMAEPretrainer,
-    batch: Mapping,
-    sample: int = 0,
-    mask: bool = True,
-    mask_ratio: float | None = None,
-    seed: int | None = 0,
-) -> dict[str, Any]:
-    """Render ``batch`` with ``model`` (eval mode) and keep sample ``sample`` as NumPy arrays.
-
-    Args:
-        model: an NSMAEPretrainer.
-        batch: a collated batch (e.g. from :func:`load_sample_batch`).
-        sample: which sample of the batch to keep.
-        mask: apply the model's maskers (the pre-training input); False: render the clean input.
-        mask_ratio: override the IMAGE masker's ratio for this render (the paper's Fig. 4 (b) / Fig. 5).
-        seed: seed of the global RNG the maskers draw from (None: leave the RNG alone).
-
-    Returns:
-        The record (arrays are float32 unless noted; N cameras, render grid H' x W', D depth
-        samples, BEV grid Y x X):
-
-        - ``sample_token``, ``cam_names`` (N,), ``mask_ratio`` (image, or None), ``voxel_mask_ratio``;
-        - PER (when the model has a ``per`` head): ``input_img`` / ``masked_img`` (N, H, W, 3) in
-          [0, 1] (the masked input de-normalised; equal to ``input_img`` without image masking),
-          ``img_mask`` (N, H/s, W/s) bool or None, ``ray_masked`` (N, H', W') fraction of each
-          ray's footprint that was masked, ``color_pred`` / ``color_target`` (N, H', W', 3),
-          ``depth_pred`` / ``depth_target`` (N, H', W') metres, ``depth_valid`` (N, H', W') bool,
-          ``acc`` (N, H', W'), ``sigma`` / ``transmittance`` / ``weights`` (N, D, H', W'),
-          ``sample_depths`` / ``deltas`` (D,) metres, ``dbound`` [d_min, d_max, step],
-          ``depth_probs`` (N, D, h, w) the view transform's depth distribution on its feature grid;
-        - BEV (with a ``bev`` head): ``bev_depth_pred`` / ``bev_depth_target`` / ``bev_acc`` (Y, X),
-          ``bev_valid`` (Y, X) bool, ``point_cloud_range`` (6,);
-        - ``points`` (P, 3) the sample's lidar points, ``kept_points`` (P', 3) the points of the
-          voxels the encoder saw (all points without a voxel masker).
-    """
-    from nsmae.models.renderers.targets import make_color_target
-
-    model.eval()
-    device = next(model.parameters()).device
-    batch = _to_device(dict(batch), device)
-    n_batch = int(batch["img"].shape[0]) if "img" in batch else len(batch["points"])
-    if not 0 <= sample < n_batch:
-        raise DataError(f"collect_render: sample {sample} is out of range for a batch of {n_batch}")
-    img_masker = model.maskers["img"] if "img" in model.maskers else None
-    old_ratio = img_masker.ratio if img_masker is not None else None
-    if mask_ratio is not None:
-        if img_masker is None:
-            raise ConfigError("collect_render: mask_ratio is set but the model has no image masker (maskers.img)")
-        from nsmae.models.maskers.base import check_ratio
-
-        img_masker.ratio = check_ratio(mask_ratio, "collect_render", "mask_ratio")
-    try:
-        if seed is not None:
-            torch.manual_seed(seed)
-        out = model.render(batch, mask=mask)
-    finally:
-        if img_masker is not None:
-            img_masker.ratio = old_ratio
-    masks = out["masks"]
-    rec: dict[str, Any] = {
-        "sample_token": str(batch["sample_token"][sample]) if "sample_token" in batch else str(sample),
-        "mask_ratio": (img_masker.ratio if mask_ratio is None else float(mask_ratio))
-        if (mask and img_masker is not None) else None,
-        "voxel_mask_ratio": float(model.maskers["voxel"].ratio) if (mask and "voxel" in model.maskers) else None,
-    }
-    names = batch.get("cam_names")
-    if "per" in out:
-        per = out["per"]
-        if per["ray_index"] is not None:  # only in training; eval renders every ray
-            raise DataError("collect_render: the perspective head rendered a ray subset; call it in eval mode")
-        grid = tuple(per["depth"].shape[-2:])
-        mean, std = batch["img_norm_mean"], batch["img_norm_std"]
-        img = batch["img"]
-        masked = out["masked_img"] if out["masked_img"] is not None else img
-        rec["cam_names"] = list(names[sample]) if names is not None else [str(i) for i in range(img.shape[1])]
-        rec["input_img"] = _np(make_color_target(img, mean, std)[sample].permute(0, 2, 3, 1))  # (N, H, W, 3)
-        rec["masked_img"] = _np(make_color_target(masked, mean, std)[sample].permute(0, 2, 3, 1))
-        img_mask = masks.get("img")
-        rec["img_mask"] = img_mask[sample].cpu().numpy().astype(bool) if img_mask is not None else None
-        rec["ray_masked"] = _np(_footprint(img_mask[sample], grid)) if img_mask is not None else \
-            np.zeros((img.shape[1], *grid), np.float32)
-        rec["color_pred"] = _np(per["rendered"][sample].permute(0, 2, 3, 1))  # (N, H', W', 3)
-        rec["color_target"] = _np(make_color_target(img, mean, std, size=grid)[sample].permute(0, 2, 3, 1))
-        rec["depth_pred"] = _np(per["depth"][sample])
-        rec["acc"] = _np(per["acc"][sample])
-        for key in ("sigma", "transmittance", "weights"):
-            rec[key] = _np(per[key][sample])  # (N, D, H', W')
-        head = model.render_heads["per"]
-        rec["sample_depths"] = _np(head.sample_depths)
-        rec["deltas"] = _np(head.sample_deltas)
-        rec["dbound"] = list(head.dbound)
-        if "depth_probs" in out["embedding"]:
-            rec["depth_probs"] = _np(out["embedding"]["depth_probs"][sample])  # (N, D, h, w) feature grid
-        if "depth_per_target" in batch:
-            target = batch["depth_per_target"][sample]
-            valid = batch["depth_per_valid"][sample] if "depth_per_valid" in batch else target > 0
-            if tuple(target.shape[-2:]) != grid:
-                raise DataError(
-                    f"collect_render: depth_per_target is {tuple(target.shape)} but the render grid is {grid}; "
-                    f"set MakeDepthTargets' downsample so that the two agree"
-                )
-            rec["depth_target"], rec["depth_valid"] = _np(target), valid.cpu().numpy().astype(bool)
-    if "bev" in out:
-        bev = out["bev"]
-        rec["bev_depth_pred"] = _np(bev["depth"][sample])
-        rec["bev_acc"] = _np(bev["acc"][sample])
-        rec["point_cloud_range"] = np.asarray(model.render_heads["bev"].point_cloud_range, np.float32)
-        if "depth_bev_target" in batch:
-            target = batch["depth_bev_target"][sample]
-            valid = batch["depth_bev_valid"][sample] if "depth_bev_valid" in batch else target >= 0
-            rec["bev_depth_target"], rec["bev_valid"] = _np(target), valid.cpu().numpy().astype(bool)
-    if "points" in batch:
-        rec["points"] = _np(batch["points"][sample][:, :3])
-        rec["kept_points"] = rec["points"]
-        if "voxel" in masks and "voxels" in batch:
-            of_sample = batch["voxel_coords"][:, 0] == sample
-            keep = of_sample & ~masks["voxel"]
-            vox, num = batch["voxels"][keep], batch["num_points"][keep]  # (V', K, F), (V',)
-            filled = torch.arange(vox.shape[1], device=vox.device) < num[:, None]  # (V', K)
-            rec["kept_points"] = _np(vox[filled][:, :3])
-    return rec
-
-
-# --------------------------------------------------------------------------- plotting
-
-
 def _figure(width: float, height: float) -> Figure:
-    from matplotlib.figure import Figure
-
     return Figure(figsize=(width, height), layout="constrained")
 
 
 def _cmap(name: str):
-    import matplotlib
-
     return matplotlib.colormaps[name].with_extremes(bad=_MISSING)
 
 
@@ -540,36 +288,3 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 130) -> Path:
         fig.savefig(f, format="png", dpi=dpi)
     fig.clear()
     return path
-
-
-def visualize_render(
-    config: str | os.PathLike | Config,
-    checkpoint: str | os.PathLike | None,
-    out_dir: str | os.PathLike,
-    index: int = 0,
-    split: str = "val",
-    cfg_options: Sequence[str] | Mapping | None = None,
-    mask_ratio: float | None = None,
-    mask: bool = True,
-    num_rays: int = 4,
-    seed: int = 0,
-    device: str | torch.device = "cpu",
-) -> dict[str, Path]:
-    """Build, load, render sample ``index`` of ``split`` and write the three figures into ``out_dir``.
-
-    Returns ``{'cameras': .../render_cameras.png, 'bev': .../render_bev.png, 'rays': .../rays.png}``
-    (a figure whose render head the model lacks is skipped).
-    """
-    model, cfg = load_pretrainer(config, checkpoint, cfg_options, device)
-    batch = load_sample_batch(cfg, index, split)
-    record = collect_render(model, batch, mask=mask, mask_ratio=mask_ratio, seed=seed)
-    out_dir = Path(out_dir)
-    written: dict[str, Path] = {}
-    if "color_pred" in record:
-        written["cameras"] = save_figure(plot_render_cameras(record), out_dir / "render_cameras.png")
-        written["rays"] = save_figure(plot_rays(record, num_rays), out_dir / "rays.png")
-    if "bev_depth_pred" in record:
-        written["bev"] = save_figure(plot_render_bev(record), out_dir / "render_bev.png")
-    if not written:
-        raise DataError("visualize_render: the model renders neither a perspective nor a BEV view")
-    return written

@@ -11,7 +11,7 @@ from mcap_ros1.decoder import DecoderFactory
 
 from nsmae.datasets.mcap import McapDataset
 from nsmae.errors import ConfigError, DataError
-from nsmae.registry import DATASETS, FUNCTIONS
+from nsmae.registry import FUNCTIONS
 
 LIDAR = "/os1_cloud_node/points"
 
@@ -60,13 +60,15 @@ def test_example_config_builds_and_collates(ouster_file, tmp_path):
     from pathlib import Path
 
     from nsmae import register_all_modules
+    from nsmae.apis import build_dataset
     from nsmae.config import Config
 
     register_all_modules()
     cfg = Config.fromfile(str(Path(__file__).resolve().parents[3] / "configs/_base_/datasets/mcap_example.py"))
     d = copy.deepcopy(cfg.train_dataloader.dataset)
     d["data_root"], d["index_cache"] = str(ouster_file.parent), str(tmp_path)
-    ds = DATASETS.build(d)
+    cfg.train_dataloader.dataset = d
+    ds = build_dataset(cfg, "train")  # with the config's geometry, as the runner builds it
     batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([ds[0], ds[1]])
     assert batch["voxels"].shape[1:] == (10, 5) and batch["voxel_coords"][:, 0].max() == 1
     assert float(batch["voxels"][..., 3].max()) <= 1.0  # normalize_intensity with intensity_range [0, 1000]
@@ -196,14 +198,13 @@ def test_random_access_reads_only_its_chunks(tmp_path, ros2_file, ros2_helpers):
 
 def test_pipeline_with_cameras(tmp_path, ros2_file, ros2_helpers):
     p = _scene(tmp_path / "drive.mcap", ros2_file, ros2_helpers)
-    rng = [-20.0, -20.0, -3.0, 20.0, 20.0, 3.0]
+    geometry = dict(point_cloud_range=[-20.0, -20.0, -3.0, 20.0, 20.0, 3.0], voxel_size=[0.5, 0.5, 0.5])
     pipe = [dict(type="ImageAug3D", final_dim=[16, 24], resize_lim=[0.75, 0.75], bot_pct_lim=[0.0, 0.0],
                  rot_lim=[0.0, 0.0], rand_flip=False, is_train=False),
-            dict(type="PointsRangeFilter", point_cloud_range=rng),
-            dict(type="Voxelize", point_cloud_range=rng, voxel_size=[0.5, 0.5, 0.5], max_num_points=4,
-                 max_voxels=100),
+            dict(type="PointsRangeFilter"),  # the dataset hands its geometry to both steps
+            dict(type="Voxelize", max_num_points=4, max_voxels=100),
             dict(type="NormalizeImages", mean=[0.5, 0.5, 0.5], std=[0.25, 0.25, 0.25])]
-    ds = _ds(p, pipeline=pipe)
+    ds = _ds(p, pipeline=pipe, geometry=geometry)
     batch = FUNCTIONS.get("multimodal_collate")([ds[0], ds[1]])
     assert tuple(batch["img"].shape) == (2, 2, 3, 16, 24) and tuple(batch["cam2lidar"].shape) == (2, 2, 4, 4)
     assert batch["sample_token"] == ["drive_000000", "drive_000001"]

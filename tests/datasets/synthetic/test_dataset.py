@@ -77,7 +77,8 @@ def test_info_files_follow_the_format(dataset):
             _mat(s["ego2global"], (4, 4))
             lidar = s["lidar"]
             assert lidar["num_features"] == 5 and lidar["path"] == f"samples/LIDAR_TOP/{s['token']}.bin"
-            np.testing.assert_allclose(_mat(lidar["lidar2ego"], (4, 4)), [[1, 0, 0, 0.94], [0, 1, 0, 0], [0, 0, 1, 1.84],
+            np.testing.assert_allclose(_mat(lidar["lidar2ego"], (4, 4)),
+                                       [[1, 0, 0, 0.94], [0, 1, 0, 0], [0, 0, 1, 1.84],
                                                                          [0, 0, 0, 1]])
             pts = np.fromfile(root / lidar["path"], "<f4").reshape(-1, 5)
             assert len(pts) > 1000 and (pts[:, 3] >= 0).all() and (pts[:, 3] <= 1).all()
@@ -92,7 +93,8 @@ def test_info_files_follow_the_format(dataset):
                 assert cam["path"] == f"samples/{name}/{s['token']}.png" and (cam["height"], cam["width"]) == (32, 88)
                 K = _mat(cam["cam_intrinsic"], (3, 3))
                 assert K[0, 0] > 0 and K[1, 1] > 0 and list(K[2]) == [0, 0, 1]
-                np.testing.assert_allclose(np.linalg.inv(_mat(lidar["lidar2ego"], (4, 4))) @ _mat(cam["cam2ego"], (4, 4)),
+                cam2lidar = np.linalg.inv(_mat(lidar["lidar2ego"], (4, 4))) @ _mat(cam["cam2ego"], (4, 4))
+                np.testing.assert_allclose(cam2lidar,
                                            _mat(cam["cam2lidar"], (4, 4)), atol=1e-12)
                 img = cv2.imread(str(root / cam["path"]), cv2.IMREAD_UNCHANGED)
                 assert img.shape == (32, 88, 3) and img.dtype == np.uint8 and cam["timestamp"] == s["timestamp"]

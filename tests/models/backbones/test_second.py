@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.backbones import SECOND, SECONDFPN
 from nsmae.registry import MODELS
 
@@ -92,8 +92,9 @@ def test_errors():
         SECOND(4, norm_cfg=dict(type="GN"))
     with pytest.raises(ConfigError, match="must be 1 / integer"):
         SECONDFPN(in_channels=(4,), out_channels=(4,), upsample_strides=(0.3,))
-    with pytest.raises(DataError, match=r"expected a \(B, 4, Y, X\) BEV map"):
+    with pytest.raises(ValueError, match=r"expected a \(B, 4, Y, X\) BEV map") as err:
         SECOND(4)(torch.zeros(1, 3, 8, 8))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
     fpn = SECONDFPN(in_channels=(2, 2), out_channels=(2, 2), upsample_strides=(1, 2))
     with pytest.raises(DataError, match="the resampled maps differ in size"):
         fpn([torch.zeros(1, 2, 9, 9), torch.zeros(1, 2, 5, 5)])

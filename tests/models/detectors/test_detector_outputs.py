@@ -1,6 +1,7 @@
-"""Detector outputs in the evaluation forms: boxes predicted in an augmented frame come back in the sample's
-own frame as nuScenes submission boxes that score AP 1 against the sample's ground truth; lidar-frame boxes
-made from real KITTI labels come back as the same KITTI labels (hand-parsed calibration, float64)."""
+"""Detector outputs and the evaluation forms made of them: boxes predicted in an augmented frame come back in
+the sample's own lidar frame, and the metric's nuScenes submission boxes of them score AP 1 against the
+sample's ground truth; lidar-frame boxes made from real KITTI labels come back as the same KITTI labels
+(hand-parsed calibration, float64)."""
 
 from pathlib import Path
 
@@ -9,12 +10,11 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_model
 from nsmae.config import Config
-from nsmae.evaluation.kitti import lidar_boxes_to_kitti_anno, read_kitti_label
-from nsmae.evaluation.nuscenes import DETECTION_CVPR_2019, evaluate_nuscenes
-from nsmae.pipelines.transforms_3d import transform_boxes
-from nsmae.registry import DATASETS, FUNCTIONS, MODELS
-from nsmae.structures import CLASSES
+from nsmae.evaluation.nuscenes import DETECTION_CVPR_2019, evaluate_nuscenes, submission_boxes
+from nsmae.registry import DATASETS, FUNCTIONS
+from nsmae.structures import CLASSES, lidar_boxes_to_kitti_anno, read_kitti_label, transform_boxes
 
 REPO = Path(__file__).resolve().parents[3]
 KITTI = REPO / ".." / "shared" / "data" / "kitti_object_3frames" / "training"
@@ -24,7 +24,7 @@ register_all_modules()
 def _map_only_bevfusion():
     cfg = Config.fromfile(str(REPO / "configs" / "bevfusion" / "bevfusion-tiny_synthetic.py"))
     cfg.model.heads.object = None  # the box forms below do not need a detection head
-    return MODELS.build(cfg.model), cfg
+    return build_model(cfg), cfg
 
 
 def test_augmented_predictions_come_back_as_nuscenes_boxes_with_ap_1(synthetic_root):
@@ -41,7 +41,7 @@ def test_augmented_predictions_come_back_as_nuscenes_boxes_with_ap_1(synthetic_r
     batch = collate([ds[0], ds[1]])
     assert not torch.allclose(batch["lidar_aug_matrix"][0].double(), torch.eye(4, dtype=torch.float64))
     gt_cfg = {"samples": {}, "results": {}}
-    pred = {"results": {}}
+    outs = []
     for i in range(2):
         # augmented frame: what a head would predict on this input (GT without lidar points are not scored,
         # so predicting them would be false positives)
@@ -50,15 +50,18 @@ def test_augmented_predictions_come_back_as_nuscenes_boxes_with_ap_1(synthetic_r
         det = {"boxes_3d": boxes, "scores_3d": torch.linspace(0.9, 0.5, len(boxes)),
                "labels_3d": batch["gt_labels_3d"][i][seen]}
         out = model._format_boxes(batch, i, det)
+        assert set(out) == {"boxes_3d", "scores_3d", "labels_3d"}  # the lidar frame only
+        outs.append(out)
         token = batch["sample_token"][i]
         gt_cfg["samples"][token] = {"ego_translation": list(map(float, batch["ego_translation"][i]))}
         gt_cfg["results"][token] = batch["gt_nusc_boxes"][i]
-        pred["results"][token] = out["nusc_boxes"]
         # the lidar-frame boxes are the un-augmented GT (the augmentation is a similarity, exactly invertible)
         ref = plain[i]["gt_bboxes_3d"][seen.numpy()].astype(np.float64)
         got = out["boxes_3d"].numpy().astype(np.float64)
         assert np.allclose(got[:, :6], ref[:, :6], atol=2e-3) and np.allclose(np.cos(got[:, 6] - ref[:, 6]), 1,
                                                                               atol=1e-5)
+    # what NuScenesMetric.process makes of them: the submission boxes through the batch's poses
+    pred = {"results": dict(zip(batch["sample_token"], submission_boxes(batch, outs, CLASSES)))}
     metrics = evaluate_nuscenes(gt_cfg, pred)
     rng = DETECTION_CVPR_2019["class_range"]
     present = {b["detection_name"] for t, bs in gt_cfg["results"].items() for b in bs if b["num_pts"] > 0 and

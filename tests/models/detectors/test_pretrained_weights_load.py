@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_model
 from nsmae.config import Config
-from nsmae.registry import MODELS
 from nsmae.runner.checkpoint import load_weights
 
 REPO = Path(__file__).resolve().parents[3]
@@ -25,13 +25,13 @@ PAIRS = [  # (pre-train config, fine-tune config)
 @pytest.mark.parametrize("pre, fine", PAIRS, ids=[Path(f).stem for _, f in PAIRS])
 def test_exported_embedding_loads_with_only_the_task_side_new(pre, fine, tmp_path):
     torch.manual_seed(0)
-    pretrainer = MODELS.build(Config.fromfile(str(REPO / pre)).model)
+    pretrainer = build_model(Config.fromfile(str(REPO / pre)))
     with torch.no_grad():  # make the pre-trained values recognisable
         for p in pretrainer.embedding.parameters():
             p.add_(0.5)
     path = tmp_path / "embedding.pth"
     pretrainer.export_embedding(path)
-    detector = MODELS.build(Config.fromfile(str(REPO / fine)).model)
+    detector = build_model(Config.fromfile(str(REPO / fine)))
     report = load_weights(detector, path)
     assert report["unexpected"] == [] and report["shape_mismatch"] == []
     assert not [k for k in report["missing"] if k.startswith("embedding.")]

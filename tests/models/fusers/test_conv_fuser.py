@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.models.fusers import ConcatFuser, ConvFuser
 from nsmae.registry import MODELS
 
@@ -53,9 +53,10 @@ def test_errors():
     with pytest.raises(ConfigError, match="in_channels must be a list of positive ints"):
         ConvFuser(5, 3)
     fuser = ConvFuser([3, 2], 4)
-    with pytest.raises(DataError, match="same B, Y and X"):
+    with pytest.raises(ValueError, match="same B, Y and X") as err:
         fuser([torch.zeros(1, 3, 4, 4), torch.zeros(1, 2, 4, 5)])
-    with pytest.raises(DataError, match=r"expected channels \[3, 2\]"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match=r"expected channels \[3, 2\]"):
         fuser([torch.zeros(1, 2, 4, 4), torch.zeros(1, 3, 4, 4)])
-    with pytest.raises(DataError, match="non-empty list"):
+    with pytest.raises(TypeError, match="non-empty list"):
         ConcatFuser()(torch.zeros(1, 2, 4, 4))

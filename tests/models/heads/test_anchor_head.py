@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.heads.anchor_head import (
     AnchorHead3D,
     decode_boxes,
@@ -22,6 +22,7 @@ from nsmae.models.heads.anchor_head import (
     max_iou_assign,
 )
 from nsmae.registry import MODELS
+from nsmae.structures import KITTI_CLASSES, Geometry
 
 CAR, PED, CYC = (3.9, 1.6, 1.56), (0.8, 0.6, 1.73), (1.76, 0.6, 1.73)
 HAS_NMS = importlib.util.find_spec("nsmae.ops.nms") is not None
@@ -31,6 +32,7 @@ def _head(x_range=(0.0, 8.0), y_range=(-2.0, 2.0), in_channels=8, **kw) -> Ancho
     x0, x1 = x_range
     y0, y1 = y_range
     ranges = [[x0, y0, -1.78, x1, y1, -1.78], [x0, y0, -0.6, x1, y1, -0.6], [x0, y0, -0.6, x1, y1, -0.6]]
+    kw.setdefault("classes", KITTI_CLASSES)
     return AnchorHead3D(in_channels=in_channels, anchor_ranges=ranges, **kw)
 
 
@@ -56,7 +58,7 @@ def test_anchor_grid_hand_worked():
 
 def test_kitti_anchor_grid_is_the_bev_cell_centres():
     pcr, voxel, factor = [0, -40, -3, 70.4, 40, 1], [0.05, 0.05, 0.1], 8
-    head = AnchorHead3D(in_channels=4, point_cloud_range=pcr, voxel_size=voxel, out_size_factor=factor)
+    head = AnchorHead3D(in_channels=4, classes=KITTI_CLASSES, geometry=Geometry(pcr, voxel), out_size_factor=factor)
     assert head.expected_size == (200, 176)
     a = head.anchors((200, 176), dtype=torch.float64)
     s = 0.05 * 8
@@ -68,18 +70,26 @@ def test_kitti_anchor_grid_is_the_bev_cell_centres():
     assert out["bbox_pred"].shape == (1, 6 * 7, 200, 176) and out["dir_cls_pred"].shape == (1, 12, 200, 176)
     with pytest.raises(DataError, match="BEV map is"):
         head(torch.zeros(1, 4, 100, 88))
+    with pytest.raises(ValueError, match=r"feats must be a \(B, 4, Y, X\) BEV map, got \(1, 3, 200, 176\)") as err:
+        head(torch.zeros(1, 3, 200, 176))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(TypeError, match="feats must be a .* BEV map, got ndarray"):
+        head(torch.zeros(1, 4, 200, 176).numpy())
+    with pytest.raises(ValueError, match="feats is an empty sequence"):
+        head([])
 
 
 def test_config_errors():
-    from nsmae.errors import ConfigError
-
     with pytest.raises(ConfigError, match="must span the BEV grid"):
-        AnchorHead3D(in_channels=4, point_cloud_range=[0, -39.68, -3, 69.12, 39.68, 1])
+        AnchorHead3D(in_channels=4, classes=KITTI_CLASSES,
+                     geometry=dict(point_cloud_range=[0, -39.68, -3, 69.12, 39.68, 1], voxel_size=[0.16, 0.16, 4]))
     with pytest.raises(ConfigError, match="one anchor size and range per class"):
         AnchorHead3D(in_channels=4, classes=["Car", "Pedestrian"])
     with pytest.raises(ConfigError, match="pos_iou_thr"):
-        AnchorHead3D(in_channels=4, pos_iou_thr=[0.6, 0.5])
-    head = MODELS.build({"type": "AnchorHead3D", "in_channels": 4})
+        AnchorHead3D(in_channels=4, classes=KITTI_CLASSES, pos_iou_thr=[0.6, 0.5])
+    with pytest.raises(ConfigError, match="AnchorHead3D needs its class list"):  # no silent KITTI default
+        AnchorHead3D(in_channels=4)
+    head = MODELS.build({"type": "AnchorHead3D", "in_channels": 4}, context={"classes": KITTI_CLASSES})
     assert head.classes == ("Car", "Pedestrian", "Cyclist") and head.num_anchors == 6
 
 
@@ -237,8 +247,12 @@ def test_bad_ground_truth_is_refused():
         head.loss(preds, [torch.tensor([[3.5, -1.0, -1.0, *CAR, 0.0]])], [torch.tensor([3])])
     with pytest.raises(DataError, match="non-positive size"):
         head.loss(preds, [torch.tensor([[3.5, -1.0, -1.0, 0.0, 1.6, 1.56, 0.0]])], [torch.tensor([0])])
-    with pytest.raises(DataError, match="expected 1"):
+    with pytest.raises(ValueError, match="expected 1") as err:
         head.loss(preds, [], [])
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="preds lacks 'dir_cls_pred'"):
+        head.loss({k: v for k, v in preds.items() if k != "dir_cls_pred"}, [torch.zeros(0, 7)],
+                  [torch.zeros(0, dtype=torch.long)])
 
 
 # ----------------------------------------------------------------------------- decoding and prediction
@@ -280,9 +294,10 @@ def test_predict_thresholds_and_nms():
 
 def test_overfit_recovers_three_boxes():
     torch.manual_seed(0)
-    head = AnchorHead3D(in_channels=64, anchor_ranges=[[0, -6.4, -1.78, 12.8, 6.4, -1.78],
-                                                       [0, -6.4, -0.6, 12.8, 6.4, -0.6],
-                                                       [0, -6.4, -0.6, 12.8, 6.4, -0.6]])
+    head = AnchorHead3D(in_channels=64, classes=KITTI_CLASSES,
+                        anchor_ranges=[[0, -6.4, -1.78, 12.8, 6.4, -1.78],
+                                       [0, -6.4, -0.6, 12.8, 6.4, -0.6],
+                                       [0, -6.4, -0.6, 12.8, 6.4, -0.6]])
     bev = torch.randn(1, 64, 32, 32)  # 0.4 m cells over [0, 12.8] x [-6.4, 6.4]
     gt = torch.tensor([[6.1, 2.05, -0.9, 3.9, 1.6, 1.56, 0.3],    # car
                        [3.0, -3.0, -0.8, 0.8, 0.6, 1.73, -1.2],   # pedestrian

@@ -6,14 +6,21 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import DataError, NsmaeError
 from nsmae.models.heads.bev_seg_head import BEVSegHead, sigmoid_focal_loss
+from nsmae.structures import Geometry
+
+
+def _geometry(bev_range, map_range, map_resolution) -> Geometry:
+    """A geometry over ``bev_range`` (one voxel per 2 m, one layer over [-5, 3] m) with the map grid given."""
+    x0, y0, x1, y1 = bev_range
+    return Geometry([x0, y0, -5, x1, y1, 3], [2, 2, 8], map_range=map_range, map_resolution=map_resolution)
 
 
 def test_resampling_of_a_linear_ramp_gives_the_metric_cell_centres():
     # Input map over [-32, 32] m at 2 m cells holding each cell centre's x (channel 0) and y (channel 1):
     # bilinear sampling of a linear function is exact, so output cell (j, i) must read its own centre.
-    head = BEVSegHead(2, input_range=[-32, -32, 32, 32], output_range=[-20, -10, 20, 30], resolution=0.5)
+    head = BEVSegHead(2, geometry=_geometry([-32, -32, 32, 32], [-20, -10, 20, 30], 0.5))
     assert head.grid_size == (80, 80)
     c = -31 + 2 * torch.arange(32, dtype=torch.float32)
     ramp = torch.stack([c.view(1, 32).expand(32, 32), c.view(32, 1).expand(32, 32)])[None]
@@ -25,7 +32,7 @@ def test_resampling_of_a_linear_ramp_gives_the_metric_cell_centres():
 
 
 def test_cells_outside_the_input_get_no_evidence():
-    head = BEVSegHead(1, input_range=[-10, -10, 10, 10], output_range=[-20, -20, 20, 20], resolution=1.0)
+    head = BEVSegHead(1, geometry=_geometry([-10, -10, 10, 10], [-20, -20, 20, 20], 1.0))
     sampled = torch.nn.functional.grid_sample(torch.ones(1, 1, 10, 10), head.sample_grid[None], align_corners=False)
     assert sampled[0, 0, 0, 0] == 0 and sampled[0, 0, 20, 20] == 1
 
@@ -45,14 +52,14 @@ def test_focal_loss_matches_the_published_formula():
 
 def test_loss_terms_per_layer_and_valid_mask():
     torch.manual_seed(0)
-    head = BEVSegHead(8, input_range=[-8, -8, 8, 8], output_range=[-8, -8, 8, 8], resolution=1.0, loss="bce")
+    head = BEVSegHead(8, geometry=_geometry([-8, -8, 8, 8], None, 1.0), loss="bce")  # map_range: the BEV range
     logits = head(torch.randn(2, 8, 4, 4))
     assert logits.shape == (2, 6, 16, 16)
     gt = (torch.rand(2, 6, 16, 16) > 0.5).float()
     valid = torch.zeros(2, 16, 16)
     valid[:, :8] = 1
     losses = head.loss(logits, gt, valid)
-    assert sorted(losses) == sorted(f"loss_seg_{n}" for n in head.classes)
+    assert sorted(losses) == sorted(f"loss_seg_{n}" for n in head.map_classes)
     ref = torch.nn.functional.binary_cross_entropy_with_logits(logits[:, 2, :8], gt[:, 2, :8])
     assert torch.allclose(losses["loss_seg_walkway"], ref, atol=1e-6)
     sum(losses.values()).backward()
@@ -62,7 +69,20 @@ def test_loss_terms_per_layer_and_valid_mask():
 
 
 def test_gt_on_another_grid_is_refused_with_the_fix():
-    head = BEVSegHead(4, input_range=[-8, -8, 8, 8], output_range=[-8, -8, 8, 8], resolution=1.0)
+    head = BEVSegHead(4, geometry=dict(point_cloud_range=[-8, -8, -5, 8, 8, 3], voxel_size=[2, 2, 8],
+                                       map_resolution=1.0))
+    assert head.grid_size == (16, 16)
     logits = head(torch.randn(1, 4, 4, 4))
     with pytest.raises(DataError, match="LoadMapMasks"):
         head.loss(logits, torch.zeros(1, 6, 32, 32))
+    with pytest.raises(ValueError, match=r"expected a \(B, 4, Y, X\) BEV map, got \(1, 3, 4, 4\)") as err:
+        head(torch.randn(1, 3, 4, 4))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+
+
+def test_map_grid_of_no_whole_cells_is_a_config_error():
+    from nsmae.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"map_range along y .* \[-8.3, 8\) is 32.6 cells of 0.5, not a whole "
+                                          r"number; use a max of 7.7 or 8.2"):
+        BEVSegHead(1, geometry=_geometry([-8, -8, 8, 8], [-8, -8.3, 8, 8], 0.5))

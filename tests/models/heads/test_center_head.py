@@ -6,15 +6,16 @@ import pytest
 import torch
 
 import nsmae.models.heads.center_head  # noqa: F401  (registers CenterHead until heads/__init__ imports it)
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.heads.center_head import CenterHead
 from nsmae.registry import MODELS
-from nsmae.structures import CLASSES, KITTI_CLASSES
+from nsmae.structures import CLASSES, KITTI_CLASSES, Geometry
 
 # 16 m x 16 m, voxel 0.1 m, stride 8: a 20 x 20 map of 0.8 m cells.
 PCR = [-8.0, -8.0, -3.0, 8.0, 8.0, 3.0]
 VOXEL = [0.1, 0.1, 0.2]
 CELL = 0.8
+GEOMETRY = Geometry(PCR, VOXEL)
 TASKS = [dict(class_names=["car"]), dict(class_names=["truck", "construction_vehicle", "bus"]),
          dict(class_names=["pedestrian", "traffic_cone"])]
 NAN = float("nan")
@@ -22,7 +23,7 @@ NAN = float("nan")
 
 def _head(**kw):
     cfg = dict(in_channels=8, tasks=TASKS, classes=CLASSES, share_conv_channel=8, head_conv=8,
-               point_cloud_range=PCR, voxel_size=VOXEL, out_size_factor=8)
+               geometry=GEOMETRY, out_size_factor=8)
     cfg.update(kw)
     return CenterHead(**cfg)
 
@@ -246,8 +247,9 @@ def test_encode_decode_round_trip(test_cfg):
 def test_round_trip_without_velocity_kitti():
     head = CenterHead(8, [dict(class_names=["Car"]), dict(class_names=["Pedestrian", "Cyclist"])],
                       classes=KITTI_CLASSES, common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2)),
-                      share_conv_channel=8, head_conv=8, point_cloud_range=[0.0, -8.0, -3.0, 16.0, 8.0, 1.0],
-                      voxel_size=VOXEL, out_size_factor=8, test_cfg=dict(score_threshold=0.99))
+                      share_conv_channel=8, head_conv=8,
+                      geometry=dict(point_cloud_range=[0.0, -8.0, -3.0, 16.0, 8.0, 1.0], voxel_size=VOXEL),
+                      out_size_factor=8, test_cfg=dict(score_threshold=0.99))
     boxes = torch.tensor([[3.3, 1.1, -1.0, 3.9, 1.6, 1.5, 1.9], [9.0, -4.0, -0.9, 0.8, 0.6, 1.8, -0.4],
                           [12.5, 5.5, -0.8, 1.8, 0.6, 1.7, 3.0]])
     labels = torch.tensor([0, 1, 2])
@@ -298,7 +300,10 @@ def test_overfit_three_boxes():
 # ----------------------------------------------------------------- construction and errors
 def test_structure_init_and_registry():
     head = MODELS.build(dict(type="CenterHead", in_channels=[8], tasks=TASKS, share_conv_channel=8, head_conv=8,
-                             point_cloud_range=PCR, voxel_size=VOXEL, out_size_factor=8))
+                             out_size_factor=8), context={"geometry": GEOMETRY, "classes": CLASSES})
+    assert head.classes == CLASSES and head.feature_size == (20, 20)
+    # the decoding limit defaults to the geometry's BEV range grown by 8 m
+    assert list(head.test_cfg["post_center_limit_range"]) == [-16, -16, -10, 16, 16, 10]
     keys = set(head.state_dict())
     assert {"shared_conv.conv.weight", "shared_conv.bn.running_mean", "task_heads.1.heatmap.0.conv.weight",
             "task_heads.1.heatmap.0.bn.weight", "task_heads.1.heatmap.1.weight", "task_heads.0.vel.1.bias"} <= keys
@@ -326,6 +331,12 @@ def test_config_errors():
         _head(test_cfg=dict(nms_type="soft"))
     with pytest.raises(ConfigError, match="only type='L1Loss'"):
         _head(loss_bbox=dict(type="SmoothL1Loss"))
+    with pytest.raises(ConfigError, match="CenterHead needs its class list"):  # no silent nuScenes default
+        _head(classes=None)
+    with pytest.raises(ConfigError, match="CenterHead needs a geometry"):
+        _head(geometry=None)
+    with pytest.raises(ConfigError, match="a BEV stride of 3 voxels does not divide the 160 x 160"):
+        _head(out_size_factor=3)
 
 
 def test_data_errors():
@@ -339,5 +350,18 @@ def test_data_errors():
         head.loss(preds, [torch.zeros(1, 7) + 1], [torch.tensor([0])])
     with pytest.raises(DataError, match="non-finite"):
         head.loss(preds, [torch.full((1, 9), NAN)], [torch.tensor([0])])
-    with pytest.raises(DataError, match="batch size 1"):
+    # contract checks on what the calling code hands over: ValueError, not a user-data error
+    with pytest.raises(ValueError, match="batch size 1") as err:
         head.loss(preds, [torch.zeros(0, 9)] * 2, [torch.zeros(0, dtype=torch.long)] * 2)
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="1 box tensors but 2 label tensors") as err:
+        head.get_targets([torch.zeros(0, 9)], [torch.zeros(0, dtype=torch.long)] * 2)
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="expected 3 task outputs, got 2") as err:
+        head.loss(preds[:2], [torch.zeros(0, 9)], [torch.zeros(0, dtype=torch.long)])
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"expected a \(B, C, Y, X\) BEV map, got shape \(8, 20, 20\)") as err:
+        head(torch.randn(8, 20, 20))
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="expected one BEV map, got 2 maps"):
+        head([torch.randn(1, 8, 20, 20)] * 2)

@@ -9,19 +9,20 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.heads.transfusion_head import TransFusionBBoxCoder, TransFusionHead, focal_match_cost
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 PCR = [-8.0, -8.0, -3.0, 8.0, 8.0, 1.0]
 VOXEL = [0.25, 0.25, 0.2]
+GEOMETRY = Geometry(PCR, VOXEL)
 NAN = float("nan")
 
 
 def tiny_head(**kw):
-    cfg = dict(in_channels=8, classes=("car", "truck", "bus"), point_cloud_range=PCR, voxel_size=VOXEL,
-               out_size_factor=4, hidden_channel=16, num_proposals=12, num_heads=2, ffn_channel=32, head_conv=16,
-               dropout=0.0)
+    cfg = dict(in_channels=8, classes=("car", "truck", "bus"), geometry=GEOMETRY, out_size_factor=4,
+               hidden_channel=16, num_proposals=12, num_heads=2, ffn_channel=32, head_conv=16, dropout=0.0)
     cfg.update(kw)
     return TransFusionHead(**cfg)
 
@@ -39,6 +40,9 @@ def test_coder_round_trip_and_hand_values():
     c = code.T[None]  # (1, 10, n)
     back = coder.decode(c[:, 0:2], c[:, 2:3], c[:, 3:6], c[:, 6:8], c[:, 8:10])[0]
     torch.testing.assert_close(back, boxes, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="with_velocity=True needs the vel predictions") as err:
+        coder.decode(c[:, 0:2], c[:, 2:3], c[:, 3:6], c[:, 6:8])
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
     # Hand: x = 2.3 m is 10.3 cells from x_min = -8 at 1 m cells; y = -1.6 -> 6.4; sizes in log; yaw as (sin, cos).
     one = coder.encode(torch.tensor([[2.3, -1.6, -0.5, 4.0, 2.0, 1.5, math.pi / 2, 1.0, -2.0]], dtype=torch.float64))
     expected = [10.3, 6.4, -0.5, math.log(4.0), math.log(2.0), math.log(1.5), 1.0, 0.0, 1.0, -2.0]
@@ -122,9 +126,13 @@ def test_hungarian_targets_hand_worked():
 def test_every_parameter_gets_a_grad_and_registry_build():
     torch.manual_seed(0)
     head = MODELS.build(dict(type="TransFusionHead", in_channels=8, classes=["car", "truck", "bus"],
-                             point_cloud_range=PCR, voxel_size=VOXEL, out_size_factor=4, hidden_channel=16,
-                             num_proposals=10, num_heads=2, ffn_channel=32, head_conv=16, num_decoder_layers=2))
+                             out_size_factor=4, hidden_channel=16, num_proposals=10, num_heads=2, ffn_channel=32,
+                             head_conv=16, num_decoder_layers=2),
+                        context={"geometry": dict(point_cloud_range=PCR, voxel_size=VOXEL), "classes": ("x",)})
     assert isinstance(head, TransFusionHead)
+    assert head.classes == ("car", "truck", "bus")  # the dict's own classes win over the context's
+    assert (head.grid_y, head.grid_x) == (16, 16)
+    assert list(head.test_cfg["post_center_range"]) == [-16, -16, -10, 16, 16, 10]  # BEV range + 8 m
     preds = head(torch.randn(2, 8, 16, 16))
     gt = [torch.tensor([[1.0, 2.0, 0.0, 4.0, 2.0, 1.5, 0.3, 1.0, 0.0],
                         [-3.0, -4.0, 0.0, 1.0, 1.0, 1.0, 1.0, NAN, NAN]]),
@@ -199,9 +207,14 @@ def test_without_velocity_kitti_boxes():
 
 
 def test_bad_input_errors():
-    with pytest.raises(ConfigError, match="whole number"):
-        tiny_head(voxel_size=[0.3, 0.3, 0.2])
-    with pytest.raises(ConfigError, match="unknown key"):
+    with pytest.raises(ConfigError, match=r"along x .*\[-8, 8\) is 53.3333 cells of 0.3, not a whole number; use a "
+                                          r"max of 7.9 or 8.2"):
+        tiny_head(geometry=dict(point_cloud_range=PCR, voxel_size=[0.3, 0.3, 0.2]))
+    with pytest.raises(ConfigError, match="TransFusionHead needs its class list"):  # no silent nuScenes default
+        tiny_head(classes=None)
+    with pytest.raises(ConfigError, match="TransFusionHead needs a geometry"):
+        tiny_head(geometry=None)
+    with pytest.raises(ConfigError, match="unknown train_cfg keys"):
         tiny_head(train_cfg=dict(gausian_overlap=0.1))
     with pytest.raises(ConfigError, match="test_cfg.nms"):
         tiny_head(test_cfg=dict(nms=dict(type="rotated", dist_threshold=1.0)))
@@ -218,6 +231,13 @@ def test_bad_input_errors():
         head.loss(preds, [box * torch.tensor([1, 1, 1, 0, 1, 1, 1, 1, 1.0])], [torch.tensor([0])])
     with pytest.raises(DataError, match=r"expected gt_bboxes_3d \(M, 9\)"):
         head.loss(preds, [box[:, :7]], [torch.tensor([0])])
+    # contract checks on what the calling code hands over: ValueError, not a user-data error
+    with pytest.raises(ValueError, match="1 samples predicted but 2 gt_bboxes_3d and 2 gt_labels_3d") as err:
+        head.loss(preds, [box] * 2, [torch.tensor([0])] * 2)
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="expected one BEV map, got a list of 2") as err:
+        head([torch.randn(1, 8, 16, 16)] * 2)
+    assert not isinstance(err.value, NsmaeError)
 
 
 def test_overfit_recovers_three_boxes():

@@ -5,12 +5,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.models.lidar import PillarFeatureNet, PointPillarsScatter
+from nsmae.structures import Geometry
 
 DT = torch.float64
 VOXEL = (0.5, 0.25, 8.0)
 RANGE = (-4.0, -2.0, -5.0, 4.0, 2.0, 3.0)  # X = 16, Y = 16 cells
+GEOMETRY = Geometry(RANGE, VOXEL)
+GRID_4X5 = Geometry([0, 0, 0, 5, 4, 1], [1, 1, 1])  # a (Y, X) = (4, 5) pillar grid
 
 
 def _pillars(gen, v=5, k=6):
@@ -30,8 +33,7 @@ def _pillars(gen, v=5, k=6):
 
 def test_pillar_features_match_a_per_pillar_reference():
     gen = torch.Generator().manual_seed(0)
-    pfn = PillarFeatureNet(4, feat_channels=(6, 5), with_distance=True, voxel_size=VOXEL,
-                           point_cloud_range=RANGE).to(DT).eval()
+    pfn = PillarFeatureNet(4, feat_channels=(6, 5), with_distance=True, geometry=GEOMETRY).to(DT).eval()
     with torch.no_grad():
         for bn in pfn.norms:
             bn.running_mean.uniform_(-0.2, 0.2, generator=gen)
@@ -61,7 +63,7 @@ def test_pillar_features_match_a_per_pillar_reference():
 def test_avg_mode_is_the_mean_over_valid_points():
     gen = torch.Generator().manual_seed(2)
     pfn = PillarFeatureNet(4, feat_channels=(3,), with_cluster_center=False, with_voxel_center=False,
-                           voxel_size=VOXEL, point_cloud_range=RANGE, mode="avg").to(DT).eval()
+                           geometry=GEOMETRY, mode="avg").to(DT).eval()
     voxels, num_points, coords = _pillars(gen)
     out = pfn(voxels, num_points, coords)
     bn = pfn.norms[0]
@@ -73,7 +75,7 @@ def test_avg_mode_is_the_mean_over_valid_points():
 
 def test_batch_norm_statistics_use_only_valid_points():
     gen = torch.Generator().manual_seed(1)
-    pfn = PillarFeatureNet(4, feat_channels=(3,), voxel_size=VOXEL, point_cloud_range=RANGE).to(DT).train()
+    pfn = PillarFeatureNet(4, feat_channels=(3,), geometry=GEOMETRY).to(DT).train()
     pfn.norms[0].momentum = 1.0  # running_mean becomes this batch's mean
     voxels, num_points, coords = _pillars(gen)
     pfn(voxels, num_points, coords)
@@ -88,7 +90,8 @@ def test_batch_norm_statistics_use_only_valid_points():
 
 
 def test_scatter_puts_each_pillar_at_its_cell():
-    scatter = PointPillarsScatter(in_channels=2, output_shape=(4, 5))  # (Y, X)
+    scatter = PointPillarsScatter(in_channels=2, geometry=GRID_4X5)
+    assert scatter.output_shape == (4, 5)  # (Y, X)
     feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]], requires_grad=True)
     coords = torch.tensor([[0, 0, 1, 3], [1, 0, 3, 0], [1, 0, 0, 4]], dtype=torch.int32)  # (b, z, y, x)
     bev = scatter(feats, coords, batch_size=2)
@@ -106,11 +109,21 @@ def test_errors():
     with pytest.raises(ConfigError, match="mode must be 'max' or 'avg'"):
         PillarFeatureNet(mode="median")
     with pytest.raises(ConfigError, match="even except the last"):
-        PillarFeatureNet(feat_channels=(5, 4))
-    with pytest.raises(ConfigError, match=r"output_shape must be \(Y, X\)"):
-        PointPillarsScatter(2, (4, 5, 6))
-    with pytest.raises(DataError, match=r"got b in \[0, 0\], y in \[4, 4\]"):
-        PointPillarsScatter(2, (4, 5))(torch.zeros(1, 2), torch.tensor([[0, 0, 4, 0]]), 1)
-    pfn = PillarFeatureNet(4, voxel_size=VOXEL, point_cloud_range=RANGE)
-    with pytest.raises(DataError, match=r"every pillar needs 1..K=2 points"):
+        PillarFeatureNet(feat_channels=(5, 4), geometry=GEOMETRY)
+    with pytest.raises(ConfigError, match="PointPillarsScatter needs a geometry"):
+        PointPillarsScatter(2)
+    with pytest.raises(ConfigError, match="PillarFeatureNet needs a geometry"):
+        PillarFeatureNet(4)
+    # contract checks on what the calling code hands over: ValueError, not a user-data error
+    scatter = PointPillarsScatter(2, GRID_4X5)
+    with pytest.raises(ValueError, match=r"got b in \[0, 0\], y in \[4, 4\]") as err:
+        scatter(torch.zeros(1, 2), torch.tensor([[0, 0, 4, 0]]), 1)
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"pillar_features must be \(V, 2\), got \(1, 3\)"):
+        scatter(torch.zeros(1, 3), torch.tensor([[0, 0, 0, 0]]), 1)
+    pfn = PillarFeatureNet(4, geometry=dict(point_cloud_range=RANGE, voxel_size=VOXEL))
+    with pytest.raises(ValueError, match=r"every pillar needs 1..K=2 points") as err:
         pfn(torch.zeros(1, 2, 4), torch.tensor([3]), torch.zeros(1, 4, dtype=torch.long))
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"expected voxels \(V, K, F >= 4\)"):
+        pfn(torch.zeros(1, 2, 3), torch.tensor([1]), torch.zeros(1, 4, dtype=torch.long))

@@ -9,9 +9,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.models.lidar import SparseBasicBlock, SparseConvModule, SparseEncoder
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 DT = torch.float64
 # BEVFusion's nuScenes layout (paddings in our (z, y, x) order), with few channels to stay fast.
@@ -22,6 +23,15 @@ SMALL_BEVFUSION = dict(
     encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (0, 1, 1)), (0, 0)),
     block_type="basicblock",
 )
+#: The paper geometries: SECOND on KITTI (0.05 x 0.05 x 0.1 m) and BEVFusion on nuScenes (0.075 x 0.075 x 0.2 m).
+KITTI_SECOND = Geometry([0, -40, -3, 70.4, 40, 1], [0.05, 0.05, 0.1])  # sparse_shape (41, 1600, 1408)
+NUSCENES_BEVFUSION = Geometry([-54, -54, -5, 54, 54, 3], [0.075, 0.075, 0.2])  # sparse_shape (41, 1440, 1440)
+
+
+def _grid(sparse_shape) -> Geometry:
+    """A 1 m geometry whose sparse encoder grid is ``sparse_shape`` ``(Z + 1, Y, X)``."""
+    z1, y, x = sparse_shape
+    return Geometry([0, 0, 0, x, y, z1 - 1], [1, 1, 1])
 
 
 def _randomise_norms(model, gen):
@@ -92,11 +102,12 @@ def test_encoder_equals_masked_dense_network(block_type, order):
     gen = torch.Generator().manual_seed(0)
     shape = (41, 16, 12)
     if block_type == "basicblock":
-        enc = SparseEncoder(4, shape, order=order, **SMALL_BEVFUSION)
+        enc = SparseEncoder(4, _grid(shape), order=order, **SMALL_BEVFUSION)
     else:
-        enc = SparseEncoder(4, shape, order=order, base_channels=4, output_channels=3,
+        enc = SparseEncoder(4, _grid(shape), order=order, base_channels=4, output_channels=3,
                             encoder_channels=((4,), (5, 5), (6, 6), (6, 6)),
                             encoder_paddings=((1,), (1, 1), (1, 1), ((0, 1, 1), 1)))
+    assert enc.sparse_shape == shape
     enc = enc.to(DT).eval()
     with torch.no_grad():
         _randomise_norms(enc, gen)
@@ -114,16 +125,20 @@ def test_encoder_equals_masked_dense_network(block_type, order):
 # ------------------------------------------------------------------------------- shapes
 def test_output_shapes_of_the_reference_layouts():
     # mmdet3d SECOND (KITTI) layout: z 41 -> 21 -> 11 -> 5 -> 2, stride 8 in y and x.
-    second = SparseEncoder(4, (41, 1600, 1408))
+    second = SparseEncoder(4, KITTI_SECOND)
+    assert second.sparse_shape == (41, 1600, 1408)
     assert second.output_shape == (2, 200, 176) and second.out_channels == 256
     # BEVFusion nuScenes layout at 0.075 m: e_L^BEV is (B, 256, 180, 180).
     bevfusion = SparseEncoder(
-        5, (41, 1440, 1440), base_channels=16, output_channels=128, block_type="basicblock",
+        5, NUSCENES_BEVFUSION, base_channels=16, output_channels=128, block_type="basicblock",
         encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
         encoder_paddings=SMALL_BEVFUSION["encoder_paddings"],
     )
+    assert bevfusion.sparse_shape == (41, 1440, 1440)
     assert bevfusion.output_shape == (2, 180, 180) and bevfusion.out_channels == 256
-    built = MODELS.build(dict(type="SparseEncoder", in_channels=4, sparse_shape=[41, 64, 48], **SMALL_BEVFUSION))
+    built = MODELS.build(dict(type="SparseEncoder", in_channels=4, **SMALL_BEVFUSION),
+                         context={"geometry": dict(point_cloud_range=[0, 0, 0, 48, 64, 40], voxel_size=[1, 1, 1])})
+    assert built.sparse_shape == (41, 64, 48)
     coords = torch.tensor([[0, 3, 10, 7], [1, 40, 63, 47], [1, 0, 0, 0]])
     bev = built(torch.randn(3, 4), coords.int(), 2)
     assert bev.shape == (2, built.out_channels, 8, 6) and built.out_channels == 3 * 2
@@ -138,7 +153,7 @@ def test_single_voxel_reaches_only_its_receptive_field():
       z: 20 -> {10} -> {5} -> {2} (p = 1, 1, 0), then conv_out (k 3, s 2, p 0): {0, 1}.
     So e_L^BEV is non-zero exactly at rows y in {1, 2} x columns x in {2, 3}, in both z-channel blocks.
     """
-    enc = SparseEncoder(2, (41, 32, 32), **SMALL_BEVFUSION).eval()
+    enc = SparseEncoder(2, _grid((41, 32, 32)), **SMALL_BEVFUSION).eval()
     with torch.no_grad():
         for p in enc.parameters():  # positive weights and features: every active output is > 0
             p.copy_(p.abs() + 0.01)
@@ -151,7 +166,7 @@ def test_single_voxel_reaches_only_its_receptive_field():
 
 def test_samples_of_a_batch_do_not_mix():
     gen = torch.Generator().manual_seed(1)
-    enc = SparseEncoder(3, (41, 24, 24), **SMALL_BEVFUSION).eval()
+    enc = SparseEncoder(3, _grid((41, 24, 24)), **SMALL_BEVFUSION).eval()
     coords = torch.cat([(torch.rand(2, 41, 24, 24, generator=gen) < 0.03).nonzero()])
     feats = torch.randn(len(coords), 3, generator=gen)
     both = enc(feats, coords, 2)
@@ -183,7 +198,7 @@ def test_real_nuscenes_sweep_at_the_paper_geometry():
     coords = torch.stack([torch.zeros_like(keys), keys // 1440**2, keys // 1440 % 1440, keys % 1440], 1)
     assert len(keys) > 15000
 
-    enc = SparseEncoder(4, (41, 1440, 1440), **SMALL_BEVFUSION).eval()
+    enc = SparseEncoder(4, NUSCENES_BEVFUSION, **SMALL_BEVFUSION).eval()
     with torch.no_grad():
         for p in enc.parameters():
             p.copy_(p.abs() + 0.01)
@@ -202,7 +217,7 @@ def test_real_nuscenes_sweep_at_the_paper_geometry():
 # ------------------------------------------------------------------------------- freezing, errors
 def test_frozen_encoder_is_unchanged_by_an_optimizer_step():
     gen = torch.Generator().manual_seed(2)
-    enc = SparseEncoder(3, (41, 16, 16), **SMALL_BEVFUSION, frozen=True)
+    enc = SparseEncoder(3, _grid((41, 16, 16)), **SMALL_BEVFUSION, frozen=True)
     head = torch.nn.Conv2d(enc.out_channels, 1, 1)
     model = torch.nn.ModuleDict(dict(enc=enc, head=head)).train()
     assert all(not p.requires_grad for p in enc.parameters())
@@ -217,26 +232,30 @@ def test_frozen_encoder_is_unchanged_by_an_optimizer_step():
         assert torch.equal(v, before[k]), k
     assert not torch.equal(head.weight, head_before)
 
-    unfrozen = SparseEncoder(3, (41, 16, 16), **SMALL_BEVFUSION)
+    unfrozen = SparseEncoder(3, _grid((41, 16, 16)), **SMALL_BEVFUSION)
     assert all(p.requires_grad for p in unfrozen.parameters())
     unfrozen.freeze()
     assert all(not p.requires_grad for p in unfrozen.parameters()) and not unfrozen.train().conv_out.norm.training
 
 
 def test_encoder_errors():
+    grid = _grid((41, 16, 16))
+    with pytest.raises(ConfigError, match="SparseEncoder needs a geometry"):
+        SparseEncoder(4)
     with pytest.raises(ConfigError, match="block_type must be"):
-        SparseEncoder(4, (41, 16, 16), block_type="resnet")
+        SparseEncoder(4, grid, block_type="resnet")
     with pytest.raises(ConfigError, match="encoder_paddings must have one entry per layer"):
-        SparseEncoder(4, (41, 16, 16), encoder_paddings=((1,), (1, 1, 1)))
+        SparseEncoder(4, grid, encoder_paddings=((1,), (1, 1, 1)))
     with pytest.raises(ConfigError, match="identity shortcut needs in_channels == out_channels"):
-        SparseEncoder(4, (41, 16, 16), base_channels=8, encoder_channels=((4, 4, 5), (5, 5, 6), (6, 6, 7), (7, 7)),
+        SparseEncoder(4, grid, base_channels=8, encoder_channels=((4, 4, 5), (5, 5, 6), (6, 6, 7), (7, 7)),
                       encoder_paddings=SMALL_BEVFUSION["encoder_paddings"], block_type="basicblock")
     with pytest.raises(ConfigError, match="norm_cfg type must be 'BN1d'"):
-        SparseEncoder(4, (41, 16, 16), norm_cfg=dict(type="GN"))
-    enc = SparseEncoder(4, (41, 16, 16), **SMALL_BEVFUSION)
-    with pytest.raises(DataError, match=r"voxel_features must be \(V, 4\)"):
+        SparseEncoder(4, grid, norm_cfg=dict(type="GN"))
+    enc = SparseEncoder(4, grid, **SMALL_BEVFUSION)
+    with pytest.raises(ValueError, match=r"voxel_features must be \(V, 4\)") as err:
         enc(torch.zeros(2, 5), torch.zeros(2, 4, dtype=torch.long), 1)
-    with pytest.raises(DataError, match=r"y coordinates span \[16, 16\] but must lie in \[0, 15\]"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match=r"y coordinates span \[16, 16\] but must lie in \[0, 15\]"):
         enc(torch.zeros(1, 4), torch.tensor([[0, 0, 16, 0]]), 1)
-    with pytest.raises(DataError, match=r"b coordinates span \[1, 1\]"):
+    with pytest.raises(ValueError, match=r"b coordinates span \[1, 1\]"):
         enc(torch.zeros(1, 4), torch.tensor([[1, 0, 0, 0]]), 1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.lidar import HardSimpleVFE
 from nsmae.registry import MODELS
 
@@ -33,9 +33,12 @@ def test_errors():
     vfe = HardSimpleVFE(num_features=4)
     with pytest.raises(DataError, match=r"F >= num_features=4, got \(2, 3, 3\)"):
         vfe(torch.zeros(2, 3, 3), torch.ones(2, dtype=torch.long))
-    with pytest.raises(DataError, match=r"every voxel needs 1..K=3 points, got num_points in \[0, 1\]"):
+    # contract checks on what the voxelizer hands over: ValueError, not a user-data error
+    with pytest.raises(ValueError, match=r"every voxel needs 1..K=3 points, got num_points in \[0, 1\]") as err:
         vfe(torch.zeros(2, 3, 4), torch.tensor([0, 1]))
-    with pytest.raises(DataError, match=r"num_points must be \(V,\) = \(2,\)"):
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"num_points must be \(V,\) = \(2,\)") as err:
         vfe(torch.zeros(2, 3, 4), torch.ones(3, dtype=torch.long))
+    assert not isinstance(err.value, NsmaeError)
     with pytest.raises(ConfigError, match="num_features must be >= 1"):
         HardSimpleVFE(num_features=0)

@@ -13,12 +13,14 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.lidar.voxel_image_fusion import VoxelImageFusion
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 PCR = [-4.0, -4.0, -2.0, 8.0, 4.0, 2.0]
 VOXEL = [1.0, 1.0, 1.0]
+GEOMETRY = Geometry(PCR, VOXEL)
 H, W = 8, 16
 
 
@@ -46,8 +48,8 @@ def _batch(cams=(0.0,), img_aug=None, lidar_aug=None, samples=1) -> dict:
 
 def _module(image_size=(H, W), img_channels=3, **kw) -> VoxelImageFusion:
     torch.manual_seed(0)
-    return VoxelImageFusion(voxel_encoder={"type": "HardSimpleVFE", "num_features": 4}, point_cloud_range=PCR,
-                            voxel_size=VOXEL, image_size=image_size, img_channels=img_channels, **kw)
+    return VoxelImageFusion(voxel_encoder={"type": "HardSimpleVFE", "num_features": 4}, geometry=GEOMETRY,
+                            image_size=image_size, img_channels=img_channels, **kw)
 
 
 def _coords(*zyx, b=0) -> torch.Tensor:
@@ -149,9 +151,10 @@ def test_forward_concat_and_sum_fusion():
     mean = torch.stack([voxels[i, : int(n)].mean(0) for i, n in enumerate(num_points)])
     sampled = torch.stack([feats[0, :, 4, 10], feats[1, :, 4, 10], torch.zeros(5)])
 
-    m = MODELS.build({"type": "VoxelImageFusion", "voxel_encoder": {"type": "HardSimpleVFE"}, "point_cloud_range": PCR,
-                      "voxel_size": VOXEL, "image_size": [H, W], "img_channels": 5, "reduced_channels": 6,
-                      "out_channels": 8})
+    m = MODELS.build({"type": "VoxelImageFusion", "voxel_encoder": {"type": "HardSimpleVFE"}, "image_size": [H, W],
+                      "img_channels": 5, "reduced_channels": 6, "out_channels": 8},
+                     context={"geometry": dict(point_cloud_range=PCR, voxel_size=VOXEL)})
+    assert m.geometry == GEOMETRY
     out = m(voxels, num_points, coords, img_feats=(feats,), batch=_batch(samples=2))
     img = sampled @ m.img_reduce.weight.T + m.img_reduce.bias
     ref = torch.cat([mean, img], 1) @ m.fuse.weight.T + m.fuse.bias
@@ -163,6 +166,11 @@ def test_forward_concat_and_sum_fusion():
     assert s.out_channels == 4 and s.fuse is None
     out = s(voxels, num_points, coords, img_feats=feats, batch=_batch(samples=2))
     assert torch.allclose(out, mean + sampled @ s.img_reduce.weight.T + s.img_reduce.bias, atol=1e-5)
+
+    # the wrapped VFE gets the same geometry (a pillar encoder needs it for its pillar centres)
+    p = VoxelImageFusion(voxel_encoder={"type": "PillarFeatureNet", "feat_channels": [8]}, geometry=GEOMETRY,
+                         image_size=(H, W), img_channels=5)
+    assert p.vfe.voxel_size.tolist() == VOXEL and p.vfe.origin.tolist() == [-3.5, -3.5, -1.5]
 
 
 def test_matrices_from_intrinsics_and_cam2lidar():
@@ -176,14 +184,37 @@ def test_matrices_from_intrinsics_and_cam2lidar():
 def test_errors():
     m = _module()
     voxels, num_points = torch.randn(1, 4, 4), torch.tensor([1])
-    with pytest.raises(DataError, match="needs img_feats"):
-        m(voxels, num_points, _coords((1, 2, 8)))
     with pytest.raises(DataError, match="do not fit B=1"):
         m.sample_image_features(_coords((1, 2, 8)), torch.randn(2, 3, H, W), _batch())
-    with pytest.raises(DataError, match="batch indices"):
-        m.sample_image_features(_coords((1, 2, 8), b=1), torch.randn(1, 3, H, W), _batch())
     with pytest.raises(DataError, match="needs lidar2img"):
         m.sample_image_features(_coords((1, 2, 8)), torch.randn(1, 3, H, W), {})
+    # contract checks on what the calling code hands over: ValueError / TypeError, not a user-data error
+    with pytest.raises(ValueError, match="needs img_feats") as err:
+        m(voxels, num_points, _coords((1, 2, 8)))
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match="batch indices") as err:
+        m.sample_image_features(_coords((1, 2, 8), b=1), torch.randn(1, 3, H, W), _batch())
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"voxel_coords must be \(V, 4\) \(b, z, y, x\), got \(1, 3\)"):
+        m.sample_image_features(_coords((1, 2, 8))[:, 1:], torch.randn(1, 3, H, W), _batch())
+    with pytest.raises(TypeError, match=r"voxel_coords must be \(V, 4\) \(b, z, y, x\), got list"):
+        m.sample_image_features([[0, 1, 2, 8]], torch.randn(1, 3, H, W), _batch())
+    with pytest.raises(ValueError, match=r"img_feats must be \(B\*N, C, H', W'\) or \(B, N, C, H', W'\), got \(3, 8\)"):
+        m.sample_image_features(_coords((1, 2, 8)), torch.randn(3, H), _batch())
+    with pytest.raises(TypeError, match=r"img_feats must be .* got str"):
+        m.sample_image_features(_coords((1, 2, 8)), "feats", _batch())
+    with pytest.raises(TypeError, match=r"batch must be the batch dict, got list") as err:
+        m.sample_image_features(_coords((1, 2, 8)), torch.randn(1, 3, H, W), [])
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(TypeError, match=r"batch\['cam_intrinsic'\] must be a tensor of shape \(1, 1, 4, 4\), got list"):
+        m.sample_image_features(_coords((1, 2, 8)), torch.randn(1, 3, H, W),
+                                {"cam_intrinsic": K.tolist(), "lidar2cam": torch.eye(4)[None, None]})
+    with pytest.raises(ValueError, match=r"batch\['img_aug_matrix'\] must have shape \(1, 1, 4, 4\), got \(4, 4\)"):
+        m.sample_image_features(_coords((1, 2, 8)), torch.randn(1, 3, H, W),
+                                {**_batch(), "img_aug_matrix": torch.eye(4)})
+    vfe_3 = _module(vfe_channels=3)  # the wrapped VFE returns 4 channels, not the 3 said
+    with pytest.raises(ValueError, match=r"the voxel encoder returned \(1, 4\), expected \(V, 3\)"):
+        vfe_3(voxels, num_points, _coords((1, 2, 8)), img_feats=torch.randn(1, 3, H, W), batch=_batch())
     with pytest.raises(ConfigError, match="fusion must be"):
         _module(fusion="max")
     with pytest.raises(ConfigError, match="keeps the VFE"):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import BuildError, ConfigError, DataError
+from nsmae.errors import BuildError, ConfigError, NsmaeError
 from nsmae.models.losses import ReconstructionLoss
 from nsmae.registry import MODELS
 
@@ -85,7 +85,8 @@ def test_weight_is_required_and_zero_must_be_explicit():
 
 def test_empty_valid_mask_gives_zero_with_gradient_graph():
     pred = torch.rand(2, 5, requires_grad=True)
-    out = ReconstructionLoss(p=1, weight=1e-2, modality="depth_per")(pred, torch.rand(2, 5), torch.zeros(2, 5, dtype=torch.bool))
+    loss = ReconstructionLoss(p=1, weight=1e-2, modality="depth_per")
+    out = loss(pred, torch.rand(2, 5), torch.zeros(2, 5, dtype=torch.bool))
     assert out["loss_depth_per"].item() == 0.0 and out["loss_depth_per"].requires_grad
     out["loss_depth_per"].backward()
     assert torch.equal(pred.grad, torch.zeros(2, 5))
@@ -115,9 +116,10 @@ def test_channel_mean_reduction_names_and_valid_shapes():
     full = valid.unsqueeze(1).expand(2, 3, 10).clone()
     same = ReconstructionLoss(p=2, weight=1.0, modality="color", channel_dim=1)(pred, target, full)
     assert same["loss_color"].item() == pytest.approx(summed["loss_color"].item())
-    with pytest.raises(DataError, match=r"valid \(2, 3\) must have the ray shape \(2, 10\)"):
+    with pytest.raises(ValueError, match=r"valid \(2, 3\) must have the ray shape \(2, 10\)") as err:
         ReconstructionLoss(p=2, weight=1.0, modality="color", channel_dim=1)(pred, target, valid[:, :3])
-    with pytest.raises(DataError, match="must have the same shape"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match="must have the same shape"):
         ReconstructionLoss(p=2, weight=1.0, modality="color")(pred, target[:, :2])
     with pytest.raises(ConfigError, match="loss_name must start with 'loss'"):
         ReconstructionLoss(p=2, weight=1.0, modality="color", loss_name="rgb")

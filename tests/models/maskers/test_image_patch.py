@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nsmae.errors import BuildError, ConfigError, DataError
+from nsmae.errors import BuildError, ConfigError, DataError, NsmaeError
 from nsmae.models.maskers import ImagePatchMasker
 from nsmae.registry import MODELS
 
@@ -103,8 +103,9 @@ def test_errors():
     masker = ImagePatchMasker(patch_size=8, ratio=0.5)
     with pytest.raises(DataError, match=r"image size 16x20 \(H x W\) is not divisible by patch_size=8"):
         masker(_img(height=16, width=20))
-    with pytest.raises(DataError, match=r"\(B, N, C, H, W\)"):
+    with pytest.raises(ValueError, match=r"\(B, N, C, H, W\)") as err:
         masker(torch.zeros(3, 16, 16))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
     with pytest.raises(ConfigError, match=r"ratio must be a number in \[0, 1\]"):
         ImagePatchMasker(patch_size=8, ratio=1.5)
     with pytest.raises(ConfigError, match="patch_size must be a positive int"):

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.models.maskers import DepthPointMasker, RangeAwareVoxelMasker, VoxelMasker
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
 VOXEL = [0.075, 0.075, 0.2]
+GEOMETRY = Geometry(PCR, VOXEL)
 
 
 def _voxels(counts=(137, 52, 0, 9), seed=0):
@@ -59,9 +61,10 @@ def test_voxel_masks_are_seeded_and_random():
 
 def test_batch_size_errors_and_shapes():
     voxels, num_points, coords = _voxels()
-    with pytest.raises(DataError, match="batch index 3 but batch_size=2"):
+    with pytest.raises(ValueError, match="batch index 3 but batch_size=2") as err:
         VoxelMasker(0.9)(voxels, num_points, coords, batch_size=2)
-    with pytest.raises(DataError, match=r"coords must be \(V, 4\)"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match=r"coords must be \(V, 4\)"):
         VoxelMasker(0.9)(voxels, num_points, coords[:, :3])
     empty = VoxelMasker(0.9)(voxels[:0], num_points[:0], coords[:0])
     assert empty.voxels.shape == (0, 5, 4) and empty.mask.shape == (0,)
@@ -77,7 +80,7 @@ def _range_m(coords):
 
 def test_range_aware_exact_count_per_bin_and_sample():
     voxels, num_points, coords = _voxels(counts=(900, 400, 250), seed=3)
-    masker = RangeAwareVoxelMasker(point_cloud_range=PCR, voxel_size=VOXEL)
+    masker = RangeAwareVoxelMasker(geometry=GEOMETRY)
     out = masker(voxels, num_points, coords, generator=torch.Generator().manual_seed(1))
     dist = _range_m(coords)
     mask = out.mask.numpy()
@@ -91,7 +94,8 @@ def test_range_aware_exact_count_per_bin_and_sample():
 def test_range_aware_custom_bins_keep_voxels_outside_every_bin():
     voxels, num_points, coords = _voxels(counts=(500,), seed=4)
     masker = MODELS.build(
-        dict(type="RangeAwareVoxelMasker", point_cloud_range=PCR, voxel_size=VOXEL, bins=[(0, 20, 1.0), (40, 60, 0.5)])
+        dict(type="RangeAwareVoxelMasker", bins=[(0, 20, 1.0), (40, 60, 0.5)]),
+        context={"geometry": dict(point_cloud_range=PCR, voxel_size=VOXEL)},
     )
     out = masker(voxels, num_points, coords)
     dist = _range_m(coords)
@@ -103,13 +107,15 @@ def test_range_aware_custom_bins_keep_voxels_outside_every_bin():
 
 def test_range_aware_bin_errors():
     with pytest.raises(ConfigError, match="bins must be sorted and not overlap"):
-        RangeAwareVoxelMasker(PCR, VOXEL, bins=[(0, 30, 0.9), (20, 50, 0.7)])
+        RangeAwareVoxelMasker(GEOMETRY, bins=[(0, 30, 0.9), (20, 50, 0.7)])
     with pytest.raises(ConfigError, match=r"bins\[0\] ratio must be a number in \[0, 1\]"):
-        RangeAwareVoxelMasker(PCR, VOXEL, bins=[(0, 30, 1.9)])
+        RangeAwareVoxelMasker(GEOMETRY, bins=[(0, 30, 1.9)])
     with pytest.raises(ConfigError, match="min_m < max_m"):
-        RangeAwareVoxelMasker(PCR, VOXEL, bins=[(30, 0, 0.5)])
-    with pytest.raises(ConfigError, match="voxel_size"):
-        RangeAwareVoxelMasker(PCR[:4], VOXEL)
+        RangeAwareVoxelMasker(GEOMETRY, bins=[(30, 0, 0.5)])
+    with pytest.raises(ConfigError, match="geometry.point_cloud_range must be 6 finite numbers"):
+        RangeAwareVoxelMasker(dict(point_cloud_range=PCR[:4], voxel_size=VOXEL))
+    with pytest.raises(ConfigError, match="RangeAwareVoxelMasker needs a geometry"):
+        RangeAwareVoxelMasker()
 
 
 def _sparse_depth(batch=2, cams=2, height=20, width=30, seed=0):
@@ -136,5 +142,5 @@ def test_depth_point_masker_exact_count_on_a_copy():
 
 
 def test_depth_point_masker_errors():
-    with pytest.raises(DataError, match=r"\(B, N, C, H, W\)"):
+    with pytest.raises(ValueError, match=r"\(B, N, C, H, W\)"):
         DepthPointMasker(0.9)(torch.zeros(2, 8, 8))

@@ -98,7 +98,7 @@ def test_errors():
         FPN([4, 6, 8], 5, 3)(_pyramid([4, 7, 8]))
     with pytest.raises(BuildError, match=r"in_channels must be a non-empty list of ints"):
         MODELS.build(dict(type="FPN", in_channels=256, out_channels=5, num_outs=1))
-    with pytest.raises(ConfigError, match=r"norm_cfg type must be one of"):
+    with pytest.raises(ConfigError, match=r"norm_cfg type must be .BN., .BN2d., .SyncBN. or .GN."):
         GeneralizedLSSFPN([4, 6], 5, 1, norm_cfg=dict(type="LayerNorm"))
     with pytest.raises(ConfigError, match=r"num_outs=2 is fewer than the 3 levels used"):
         FPN([4, 6, 8], 5, num_outs=2)

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
+from nsmae.apis import build_model, config_context
 from nsmae.errors import BuildError, ConfigError, DataError
 from nsmae.registry import DATASETS, FUNCTIONS, MODELS
 from nsmae.runner.checkpoint import load_weights
@@ -13,16 +14,21 @@ from nsmae.runner.checkpoint import load_weights
 register_all_modules()
 
 
+def _build(cfg, model: dict):
+    """A changed ``model`` dict of the config ``cfg``, built with the config's geometry and classes."""
+    return MODELS.build(model, path="model", context=config_context(cfg))
+
+
 def _batch(cfg, pipeline_key="test_pipeline", n=2):
     ds_cfg = copy.deepcopy(cfg.train_dataloader.dataset)
     ds_cfg["pipeline"] = cfg[pipeline_key]
-    ds = DATASETS.build(ds_cfg)
+    ds = DATASETS.build(ds_cfg, context=config_context(cfg))
     return FUNCTIONS.get("multimodal_collate")([ds[i] for i in range(n)])
 
 
 def test_loss_terms_and_targets_never_touched(tiny_pretrain_cfg):
     torch.manual_seed(0)
-    model = MODELS.build(tiny_pretrain_cfg.model)
+    model = build_model(tiny_pretrain_cfg)
     batch = _batch(tiny_pretrain_cfg)
     keep = {k: batch[k].clone() for k in ("img", "voxels", "voxel_coords", "depth_per_target", "depth_bev_target")}
     out = model.loss(batch)
@@ -45,10 +51,12 @@ def test_loss_terms_and_targets_never_touched(tiny_pretrain_cfg):
 def test_freeze_really_freezes(tiny_pretrain_cfg):
     cfg = copy.deepcopy(tiny_pretrain_cfg.model)
     cfg["freeze"] = ["embedding.pts_middle_encoder"]
-    model = MODELS.build(cfg).train()
-    frozen = {n: p.detach().clone() for n, p in model.named_parameters() if n.startswith("embedding.pts_middle_encoder")}
+    model = _build(tiny_pretrain_cfg, cfg).train()
+    frozen = {n: p.detach().clone() for n, p in model.named_parameters()
+              if n.startswith("embedding.pts_middle_encoder")}
     assert frozen and all(not p.requires_grad for n, p in model.named_parameters() if n in frozen)
-    bn = [m for m in model.embedding.pts_middle_encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._NormBase)]
+    bn = [m for m in model.embedding.pts_middle_encoder.modules()
+          if isinstance(m, torch.nn.modules.batchnorm._NormBase)]
     stats = [m.running_mean.clone() for m in bn]
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.1)  # weight decay would move them too
     batch = _batch(tiny_pretrain_cfg)
@@ -62,18 +70,18 @@ def test_freeze_really_freezes(tiny_pretrain_cfg):
     moved = [n for n, p in model.named_parameters() if n.startswith("embedding.img_backbone") and p.grad is not None]
     assert moved  # the rest still trains
     with pytest.raises(BuildError, match=r"freeze: no sub-module 'embedding.pts_middel_encoder'"):
-        MODELS.build({**cfg, "freeze": ["embedding.pts_middel_encoder"]})
+        _build(tiny_pretrain_cfg, {**cfg, "freeze": ["embedding.pts_middel_encoder"]})
 
 
 def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretrain_cfg):
-    model = MODELS.build(tiny_pretrain_cfg.model)
+    model = build_model(tiny_pretrain_cfg)
     path = tmp_path / "embedding.pth"
     model.export_embedding(path)
 
     class Detector(torch.nn.Module):  # the detector layout: embedding + task heads
         def __init__(self):
             super().__init__()
-            self.embedding = MODELS.build(tiny_pretrain_cfg.model.detector.embedding)
+            self.embedding = _build(tiny_pretrain_cfg, tiny_pretrain_cfg.model.detector.embedding)
             self.head = torch.nn.Conv2d(64, 10, 1)
 
     det = Detector()
@@ -86,7 +94,7 @@ def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretra
 
 def _overfit(cfg, steps, lr):
     torch.manual_seed(0)
-    model = MODELS.build(cfg.model).train()
+    model = build_model(cfg).train()
     batch = _batch(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
     first = last = None
@@ -132,12 +140,12 @@ def test_overfits_two_samples(tiny_pretrain_cfg):
 def test_bad_configs_are_explained(tiny_pretrain_cfg):
     cfg = copy.deepcopy(tiny_pretrain_cfg.model)
     with pytest.raises(BuildError, match="detector must be a detector config dict with an 'embedding'"):
-        MODELS.build({**cfg, "detector": {"type": "BEVFusion"}})
+        _build(tiny_pretrain_cfg, {**cfg, "detector": {"type": "BEVFusion"}})
     with pytest.raises(BuildError, match=r"losses.depth_bev needs render_heads.bev"):
-        MODELS.build({**cfg, "render_heads": {"per": cfg["render_heads"]["per"]}})
+        _build(tiny_pretrain_cfg, {**cfg, "render_heads": {"per": cfg["render_heads"]["per"]}})
     with pytest.raises(BuildError, match=r"unknown key 'colour'"):
-        MODELS.build({**cfg, "losses": {"colour": cfg["losses"]["color"]}})
-    model = MODELS.build(cfg)
+        _build(tiny_pretrain_cfg, {**cfg, "losses": {"colour": cfg["losses"]["color"]}})
+    model = _build(tiny_pretrain_cfg, cfg)
     batch = _batch(tiny_pretrain_cfg)
     del batch["depth_bev_target"]
     with pytest.raises(DataError, match="add MakeDepthTargets"):
@@ -152,7 +160,7 @@ def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cf
     from nsmae.runner.checkpoint import atomic_torch_save
 
     repo = __import__("pathlib").Path(__file__).resolve().parents[3]
-    model = MODELS.build(tiny_pretrain_cfg.model)
+    model = build_model(tiny_pretrain_cfg)
     ckpt = tmp_path / "latest.pth"
     atomic_torch_save({"state_dict": model.state_dict(), "meta": {"epoch": 3, "iter": 30}}, ckpt)
     out = tmp_path / "emb.pth"
@@ -181,7 +189,7 @@ def test_each_loss_reaches_the_branches_it_renders_from(tiny_pretrain_cfg, loss,
     if loss != "depth_bev":
         cfg["render_heads"]["bev"] = None
     torch.manual_seed(0)
-    model = MODELS.build(cfg).train()
+    model = _build(tiny_pretrain_cfg, cfg).train()
     out = model.loss(_batch(tiny_pretrain_cfg))
     assert sorted(k for k in out if k.startswith("loss")) == [f"loss_{loss}"]
     out[f"loss_{loss}"].backward()

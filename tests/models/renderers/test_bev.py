@@ -7,11 +7,13 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, NsmaeError
 from nsmae.models.renderers import BEVRenderHead
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
+GEOMETRY = Geometry(PCR, [0.075, 0.075, 0.2])  # BEVFusion's nuScenes grid: 40 voxel layers
 BINS = 8  # dz = 1 m
 
 
@@ -19,7 +21,7 @@ def _hand_set_head(out_channels=0):
     """num_layers=0, 3x3 kernels with only the centre tap: sigma_k = relu(e[k]);
     radiance (k, c) = sigmoid(e[BINS + k * out_channels + c])."""
     head = BEVRenderHead(
-        in_channels=BINS * (1 + out_channels), hidden_channels=4, num_layers=0, point_cloud_range=PCR,
+        in_channels=BINS * (1 + out_channels), hidden_channels=4, num_layers=0, geometry=GEOMETRY,
         num_height_bins=BINS, out_channels=out_channels,
     ).double()
     with torch.no_grad():
@@ -58,8 +60,9 @@ def test_density_of_height_bin_k_renders_depth_k_dz_below_the_top():
 
 def test_random_head_matches_a_float64_loop_over_height_samples():
     torch.manual_seed(0)
-    head = BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=2, point_cloud_range=PCR,
-                         num_height_bins=40, sigma_activation="softplus").double()
+    head = BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=2, geometry=GEOMETRY,
+                         sigma_activation="softplus").double()
+    assert head.num_samples == 40 == GEOMETRY.height_bins  # one height sample per voxel layer by default
     out = head(torch.randn(2, 6, 5, 7, dtype=torch.float64))
     sigma = out["sigma"]  # (B, D', Y, X)
     dz = 8.0 / 40
@@ -75,12 +78,16 @@ def test_random_head_matches_a_float64_loop_over_height_samples():
 
 def test_bev_errors_and_registry():
     head = MODELS.build(dict(type="BEVRenderHead", in_channels=6, hidden_channels=5, num_layers=1,
-                             point_cloud_range=PCR, num_height_bins=41))
+                             num_height_bins=41), context={"geometry": dict(point_cloud_range=PCR,
+                                                                           voxel_size=[0.075, 0.075, 0.2])})
     assert head.num_samples == 41 and "radiance" not in head(torch.randn(1, 6, 4, 4))
-    with pytest.raises(DataError, match=r"BEV map \(B, C=6, Y, X\)"):
+    with pytest.raises(ValueError, match=r"BEV map \(B, C=6, Y, X\)") as err:
         head(torch.randn(1, 5, 4, 4))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
     with pytest.raises(ConfigError, match="num_height_bins must be a positive int"):
-        BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=1, point_cloud_range=PCR, num_height_bins=0)
+        BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=1, geometry=GEOMETRY, num_height_bins=0)
+    with pytest.raises(ConfigError, match="BEVRenderHead needs a geometry"):
+        BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=1)
     with pytest.raises(ConfigError, match="a background value needs out_channels > 0"):
-        BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=1, point_cloud_range=PCR, num_height_bins=4,
+        BEVRenderHead(in_channels=6, hidden_channels=5, num_layers=1, geometry=GEOMETRY, num_height_bins=4,
                       background=[0.0])

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError, DataError, NsmaeError
 from nsmae.models.renderers import PerspectiveRenderHead, depth_bin_samples, gather_rays
 from nsmae.registry import MODELS
 
@@ -153,8 +153,9 @@ def test_errors():
     head = PerspectiveRenderHead(in_channels=4, hidden_channels=8, num_layers=1, dbound=DBOUND)
     with pytest.raises(DataError, match=r"does not match in_channels=4 and D=118 depth bins"):
         head(torch.zeros(1, 1, 4, 100, 2, 2))
-    with pytest.raises(DataError, match=r"frustum volume \(B, N, C, D, H', W'\)"):
+    with pytest.raises(ValueError, match=r"frustum volume \(B, N, C, D, H', W'\)") as err:
         head(torch.zeros(1, 4, 118, 2, 2))
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
     with pytest.raises(ConfigError, match="dbound must be"):
         PerspectiveRenderHead(in_channels=4, hidden_channels=8, num_layers=1, dbound=[1.0, 60.0])
     with pytest.raises(ConfigError, match="kernel_size must be odd"):

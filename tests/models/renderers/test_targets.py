@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import DataError
+from nsmae.errors import NsmaeError
 from nsmae.models.renderers import gather_rays, make_color_target, sample_ray_index
 
 MEAN = [123.675, 116.28, 103.53]
@@ -44,9 +44,10 @@ def test_target_shares_no_storage_and_has_no_grad():
     target = make_color_target(img, MEAN, STD)
     assert not target.requires_grad
     assert target.untyped_storage().data_ptr() != img.untyped_storage().data_ptr()
-    with pytest.raises(DataError, match=r"img_norm_mean must have shape \(3,\) or \(B, 3\)"):
+    with pytest.raises(ValueError, match=r"img_norm_mean must have shape \(3,\) or \(B, 3\)") as err:
         make_color_target(img, [1.0, 2.0], STD)
-    with pytest.raises(DataError, match=r"\(B, N, 3, H, W\)"):
+    assert not isinstance(err.value, NsmaeError)  # an internal contract, not user input
+    with pytest.raises(ValueError, match=r"\(B, N, 3, H, W\)"):
         make_color_target(img[0], MEAN, STD)
 
 

@@ -12,8 +12,12 @@ import nsmae.models.encoders
 import nsmae.models.necks
 import nsmae.models.view_transforms  # noqa: F401  (the imports register the parts)
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
-GRID = dict(xbound=[-54.0, 54.0, 1.2], ybound=[-54.0, 54.0, 1.2], zbound=[-10.0, 10.0, 20.0], dbound=[1.0, 59.0, 2.0])
+#: BEVFusion's nuScenes geometry (0.075 m voxels over [-54, 54]^2); at bev_stride 16 / downsample 1 (or 32 / 2)
+#: the LSS splats onto 1.2 m cells: xbound = ybound = [-54, 54, 1.2].
+GEOMETRY = Geometry([-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], [0.075, 0.075, 0.2])
+GRID = dict(zbound=[-10.0, 10.0, 20.0], dbound=[1.0, 59.0, 2.0])
 
 
 def _rig(batch, cams, image_size):
@@ -32,7 +36,8 @@ def _rig(batch, cams, image_size):
 
 
 def _camera_branch(cfg_backbone, cfg_neck, cfg_vt, images, k, c2l, **kw):
-    backbone, neck, vt = (MODELS.build(c) for c in (cfg_backbone, cfg_neck, cfg_vt))
+    backbone, neck, vt = (MODELS.build(c, context={"geometry": GEOMETRY}) for c in (cfg_backbone, cfg_neck, cfg_vt))
+    assert vt.xbound == vt.ybound == [-54.0, 54.0, 1.2]
     feats = neck(backbone(images.flatten(0, 1)))  # tuple of (B*N, C, H', W')
     return vt(feats, k, c2l, **kw), (backbone, neck, vt)
 
@@ -59,7 +64,8 @@ def test_custom_registered_encoder_composes_with_neck_and_lss():
     out, (enc, neck, vt) = _camera_branch(
         dict(type=name, width=6),
         dict(type="FPN", in_channels=[6, 12], out_channels=8, num_outs=2),
-        dict(type="LSSTransform", in_channels=8, out_channels=5, image_size=(32, 88), feature_size=(8, 22), **GRID),
+        dict(type="LSSTransform", in_channels=8, out_channels=5, image_size=(32, 88), feature_size=(8, 22),
+             bev_stride=16, **GRID),
         images, k, c2l,
     )
     assert isinstance(enc, TestEncoder)
@@ -80,7 +86,7 @@ def test_reduced_paper_camera_branch_forward_backward():
              out_indices=(1, 2, 3)),
         dict(type="GeneralizedLSSFPN", in_channels=[48, 96, 192], out_channels=32, num_outs=3),
         dict(type="LSSTransform", in_channels=32, out_channels=8, image_size=(64, 176), feature_size=(8, 22),
-             downsample=2, **GRID),
+             bev_stride=32, downsample=2, **GRID),
         images, k, c2l,
     )
     assert out["e_per"].shape == (1, 3, 8, 29, 8, 22)

@@ -12,17 +12,19 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.errors import BuildError, ConfigError, DataError
+from nsmae.errors import BuildError, ConfigError, DataError, NsmaeError
 from nsmae.models.view_transforms import LSSTransform, project_points_to_depth
 from nsmae.registry import MODELS
-from nsmae.structures import NUSCENES_CAMERAS
+from nsmae.structures import NUSCENES_CAMERAS, Geometry
 
 NUSCENES = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
 
 # The hand-made rig: images 32x48 (after augmentation), features 8x12 (stride 4), a 80x80 grid of
-# 0.5 m cells over [-20, 20]^2 and one 6 m height slice, 20 depth bins of 1 m from 2.2 m.
+# 0.5 m cells over [-20, 20]^2 (the geometry's 0.0625 m voxels at the default bev_stride of 8: xbound =
+# ybound = [-20, 20, 0.5]) and one 6 m height slice, 20 depth bins of 1 m from 2.2 m.
 IMAGE, FEAT = (32, 48), (8, 12)
-GRID = dict(xbound=[-20.0, 20.0, 0.5], ybound=[-20.0, 20.0, 0.5], zbound=[-2.0, 4.0, 6.0], dbound=[2.2, 22.2, 1.0])
+GEOMETRY = Geometry([-20.0, -20.0, -2.0, 20.0, 20.0, 4.0], [0.0625, 0.0625, 0.2])
+GRID = dict(geometry=GEOMETRY, zbound=[-2.0, 4.0, 6.0], dbound=[2.2, 22.2, 1.0])
 LIT = (3, 9)  # feature pixel (h, w): image pixel u = (9 + 0.5) * 4 - 0.5 = 37.5, v = (3 + 0.5) * 4 - 0.5 = 13.5
 BIN = 7  # depth 2.2 + 7 = 9.2 m
 
@@ -86,6 +88,7 @@ def _cell(x, y, z):
 def test_lit_pixel_lands_in_the_hand_computed_cell():
     lss = _lss()
     assert lss.D == 20 and lss.bev_size == (80, 80) and lss.bev_channels == 2
+    assert lss.xbound == lss.ybound == [-20.0, 20.0, 0.5] and (lss.ny, lss.nx) == (80, 80)
     k, c2l = _rig(_intrinsic(40.0, 23.5, 15.5))  # 32x48 image, principal point at its centre
     out = lss(_lit_features(), k, c2l)
     # By hand: u = 37.5, v = 13.5, d = 9.2; camera x = (37.5 - 23.5) * 9.2 / 40 = 3.22,
@@ -155,7 +158,9 @@ def _random_rotation(g):
 
 def test_geometry_round_trip_through_random_cameras_and_augmentations():
     g = np.random.default_rng(0)
-    lss = LSSTransform(4, 3, (40, 64), (10, 16), [-30, 30, 0.5], [-30, 30, 0.5], [-5, 5, 10], [1, 21, 2])
+    lss = LSSTransform(4, 3, (40, 64), (10, 16), [-5, 5, 10], [1, 21, 2],
+                       geometry=Geometry([-30, -30, -5, 30, 30, 5], [0.0625, 0.0625, 0.25]))
+    assert lss.xbound == lss.ybound == [-30.0, 30.0, 0.5]
     B, N = 2, 3
     k = np.zeros((B, N, 3, 3))
     c2l, ida = np.tile(np.eye(4), (B, N, 1, 1)), np.tile(np.eye(4), (B, N, 1, 1))
@@ -218,8 +223,10 @@ def test_points_outside_the_grid_are_dropped():
 
 def test_downsample_block_and_gradients():
     torch.manual_seed(0)
-    lss = LSSTransform(8, 4, IMAGE, FEAT, **GRID, downsample=2)
-    assert lss.bev_size == (40, 40)
+    # the splat grid stays 0.5 m (16 voxels per BEV cell / 2), the output 1 m cells
+    lss = LSSTransform(8, 4, IMAGE, FEAT, **GRID, bev_stride=16, downsample=2)
+    assert lss.xbound == [-20.0, 20.0, 0.5] and (lss.ny, lss.nx) == (80, 80)
+    assert lss.bev_size == (40, 40) == GEOMETRY.bev_shape(16)
     k, c2l = _rig(_intrinsic(40.0, 23.5, 15.5).float())
     feats = torch.randn(4, 8, *FEAT, requires_grad=True)
     out = lss(feats, k.float(), c2l.float())
@@ -329,19 +336,47 @@ def test_errors():
     k, c2l = _rig(_intrinsic(40.0, 23.5, 15.5))
     with pytest.raises(DataError, match=r"img_feats of shape \(2, 2, 1, 8, 10\) do not fit B=2 samples x N=2 cameras"):
         lss(torch.zeros(2, 2, 1, 8, 10, dtype=torch.float64), k, c2l)
-    with pytest.raises(DataError, match=r"cam_intrinsic must have shape \(2, 2, 4, 4\) or \(2, 2, 3, 3\), got \(2, 3, 3\)"):
+    # contract checks on what the calling code hands over: ValueError / TypeError, not a user-data error
+    with pytest.raises(ValueError, match=r"cam_intrinsic must have shape \(2, 2, 4, 4\) or \(2, 2, 3, 3\), "
+                                         r"got \(2, 3, 3\)") as err:
         lss(_lit_features(), k[:, 0], c2l)
-    with pytest.raises(DataError, match=r"lidar_aug_matrix must have shape \(2, 4, 4\), got \(4, 4\)"):
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(TypeError, match=r"cam_intrinsic must be a tensor of shape \(2, 2, 4, 4\), got list"):
+        project_points_to_depth([torch.zeros(3, 4)] * 2, k.tolist(), c2l, None, None, IMAGE)
+    with pytest.raises(ValueError, match=r"lidar_aug_matrix must have shape \(2, 4, 4\), got \(4, 4\)"):
         lss(_lit_features(), k, c2l, lidar_aug_matrix=torch.eye(4))
-    with pytest.raises(DataError, match=r"cam2lidar must have shape \(B, N, 4, 4\)"):
+    with pytest.raises(ValueError, match=r"cam2lidar must have shape \(B, N, 4, 4\), got \(2, 4, 4\)") as err:
         lss(_lit_features(), k, c2l[0])
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(TypeError, match=r"cam2lidar must have shape \(B, N, 4, 4\), got list"):
+        lss(_lit_features(), k, c2l.tolist())
+    with pytest.raises(ValueError, match="img_feats is an empty sequence"):
+        lss([], k, c2l)
+    with pytest.raises(ValueError, match=r"img_feats must be \(B, N, C, H', W'\) or \(B\*N, C, H', W'\), got Tensor"):
+        lss(torch.zeros(8, 12, dtype=torch.float64), k, c2l)
+    with pytest.raises(TypeError, match=r"img_feats must be .* got ndarray"):
+        lss(_lit_features().numpy(), k, c2l)
     depth_lss = LSSTransform(1, 2, IMAGE, FEAT, **GRID, depth_input=True)
-    with pytest.raises(DataError, match=r"pass the lidar `points`"):
+    with pytest.raises(ValueError, match=r"pass the lidar `points`") as err:
         depth_lss(_lit_features().float(), k, c2l)
-    with pytest.raises(DataError, match=r"points must be a list of 2 \(P, F\) tensors, got 1"):
+    assert not isinstance(err.value, NsmaeError)
+    with pytest.raises(ValueError, match=r"points must be a list of 2 \(P, F\) tensors, got 1"):
         depth_lss(_lit_features().float(), k, c2l, points=[torch.zeros(3, 4)])
-    with pytest.raises(BuildError, match=r"dbound = \[1, 60, 0.7\].*not a whole number"):
+    with pytest.raises(TypeError, match=r"points must be a list of 2 \(P, F\) tensors, got Tensor"):
+        depth_lss(_lit_features().float(), k, c2l, points=torch.zeros(2, 3, 4))
+    with pytest.raises(ValueError, match=r"points\[1\] must be a \(P, F >= 3\) tensor, got \(3, 2\)"):
+        depth_lss(_lit_features().float(), k, c2l, points=[torch.zeros(3, 4), torch.zeros(3, 2)])
+    with pytest.raises(TypeError, match=r"points\[0\] must be a \(P, F >= 3\) tensor, got list"):
+        depth_lss(_lit_features().float(), k, c2l, points=[[[0.0, 0.0, 1.0]], torch.zeros(3, 4)])
+    with pytest.raises(ValueError, match=r"sparse_depth must have shape \(2, 2, 1, 32, 48\), got \(2, 2, 1, 8, 12\)"):
+        depth_lss(_lit_features().float(), k, c2l, sparse_depth=torch.zeros(2, 2, 1, *FEAT))
+    with pytest.raises(BuildError, match=r"dbound = \[1, 60, 0.7\]: \[1, 60\) is 84.2857 cells of 0.7, not a whole "
+                                         r"number; use a max of 59.8 or 60.5"):
         MODELS.build(dict(type="LSSTransform", in_channels=1, out_channels=2, image_size=IMAGE, feature_size=FEAT,
-                          xbound=GRID["xbound"], ybound=GRID["ybound"], zbound=GRID["zbound"], dbound=[1, 60, 0.7]))
+                          zbound=GRID["zbound"], dbound=[1, 60, 0.7]), context={"geometry": GEOMETRY})
+    with pytest.raises(ConfigError, match="LSSTransform needs a geometry"):
+        LSSTransform(1, 2, IMAGE, FEAT, GRID["zbound"], GRID["dbound"])
+    with pytest.raises(ConfigError, match=r"the LSS xbound at 3 voxels per cell: \[-20, 20\) is 213.333 cells"):
+        LSSTransform(1, 2, IMAGE, FEAT, **GRID, bev_stride=3)
     with pytest.raises(ConfigError, match=r"depth_input needs one whole-number stride"):
         LSSTransform(1, 2, (32, 48), (8, 10), **GRID, depth_input=True)

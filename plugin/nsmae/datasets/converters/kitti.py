@@ -23,16 +23,17 @@ is converted into one info file per split. Frames and boxes, translated at the d
   the bottom centre is mapped into the lidar frame with ``rect2lidar = inv(R0_rect @
   Tr_velo_to_cam)`` and lifted by h/2 along lidar +z to the geometric centre;
   ``(dx, dy, dz) = (l, w, h)`` and ``yaw = -rotation_y - pi/2`` (as
-  :func:`nsmae.evaluation.kitti.kitti_to_nsmae_boxes`). The boxes are upright in the lidar
+  :func:`nsmae.structures.kitti.kitti_camera_to_lidar_boxes`). The boxes are upright in the lidar
   frame; the calibration's residual tilt (< 1 degree) is dropped, as both toolkits do.
 - Labels: ``annos.gt_*`` hold the objects whose KITTI name (kept as it is: ``Car``,
   ``Pedestrian``, ``Cyclist``, ...) is one of the converter's ``classes`` (default
   :data:`nsmae.structures.KITTI_CLASSES`), velocities unknown (NaN, written as null),
   ``num_lidar_pts`` counted in the point file the info points to. ``annos.kitti`` keeps
   every line of the label file (``DontCare``, ``Van`` ... included) in the
-  :func:`~nsmae.evaluation.kitti.read_kitti_label` layout plus the KITTI ``difficulty``
-  and ``box_index`` (its row in ``gt_boxes``, -1 if none); :func:`kitti_anno_from_info`
-  turns it back into the dict :class:`~nsmae.evaluation.kitti.KittiMetric` reads.
+  :func:`~nsmae.structures.kitti.read_kitti_label` layout plus the KITTI ``difficulty``
+  and ``box_index`` (its row in ``gt_boxes``, -1 if none);
+  :func:`~nsmae.structures.kitti.kitti_anno_from_info` turns it back into the dict
+  :class:`~nsmae.evaluation.kitti.KittiMetric` reads.
   ``kitti_calib`` keeps the calibration matrices of the frame.
 
 ``reduced=True`` also writes ``velodyne_reduced/<id>.bin``: the points that project inside
@@ -51,13 +52,18 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from nsmae.datasets.infos import write_infos
-from nsmae.datasets.synthetic.sensors import points_in_boxes
 from nsmae.errors import DataError
-from nsmae.evaluation.kitti import kitti_to_nsmae_boxes, lidar_to_kitti_camera_boxes, read_kitti_label
 from nsmae.fileio import atomic_open
-from nsmae.structures import KITTI_CLASSES
+from nsmae.structures import (
+    KITTI_CLASSES,
+    kitti_camera_geometry,
+    kitti_camera_to_lidar_boxes,
+    points_in_boxes,
+    read_kitti_label,
+)
 
 __all__ = [
     "CALIB_KEYS",
@@ -65,11 +71,7 @@ __all__ = [
     "POINT_FEATURES",
     "convert_kitti",
     "crop_to_image",
-    "kitti_anno_from_info",
-    "kitti_camera_to_lidar_boxes",
-    "kitti_camera_geometry",
     "kitti_difficulty",
-    "lidar_to_kitti_camera_boxes",
     "read_kitti_calib",
 ]
 
@@ -137,78 +139,7 @@ def read_kitti_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return calib
 
 
-def _homogeneous(m: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[: m.shape[0], : m.shape[1]] = m
-    return out
-
-
-def kitti_camera_geometry(calib: dict[str, np.ndarray], where: str = "<calib>") -> dict[str, np.ndarray]:
-    """The image_2 camera in nsmae terms, and the rectified-frame transform of the labels.
-
-    Args:
-        calib: :func:`read_kitti_calib` output, or a sample's ``kitti_calib`` (nested lists).
-        where: the file, for error messages.
-
-    Returns:
-        float64 matrices: ``cam_intrinsic`` (3, 3) ``K = P2[:, :3]``; ``lidar2cam`` (4, 4)
-        ``T(K^-1 P2[:, 3]) @ R0_rect @ Tr_velo_to_cam`` (lidar -> camera 2, OpenCV axes) and
-        ``cam2lidar`` its inverse; ``lidar2img`` (4, 4) ``K4 @ lidar2cam`` (equal to
-        ``P2 @ R0_rect @ Tr_velo_to_cam`` padded to 4x4); ``rect2lidar`` (4, 4)
-        ``inv(R0_rect @ Tr_velo_to_cam)``: rectified camera-0 frame (label boxes) -> lidar, and
-        ``lidar2rect`` its inverse; ``P2`` (4, 4) the padded projection of that frame.
-
-    Raises:
-        DataError when ``P2`` is not of the form ``K [I | t]`` with ``K[2] = [0, 0, 1]``,
-        ``K[1, 0] = 0`` and positive focal lengths.
-    """
-    p2 = np.asarray(calib["P2"], np.float64).reshape(3, 4)
-    k = p2[:, :3]
-    if not (np.array_equal(k[2], [0.0, 0.0, 1.0]) and k[1, 0] == 0 and k[0, 0] > 0 and k[1, 1] > 0):
-        raise DataError(f"{where}: P2 must be K [I | t] with K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] and "
-                        f"fx, fy > 0 (a rectified KITTI camera), got P2[:, :3] = {k.tolist()}")
-    rect2cam = np.eye(4)
-    rect2cam[:3, 3] = np.linalg.solve(k, p2[:, 3])  # camera 2's offset from the rectified camera 0
-    velo2rect = (_homogeneous(np.asarray(calib["R0_rect"], np.float64).reshape(3, 3))
-                 @ _homogeneous(np.asarray(calib["Tr_velo_to_cam"], np.float64).reshape(3, 4)))
-    lidar2cam = rect2cam @ velo2rect
-    return {
-        "cam_intrinsic": k.copy(),
-        "lidar2cam": lidar2cam,
-        "cam2lidar": np.linalg.inv(lidar2cam),
-        "lidar2img": _homogeneous(k) @ lidar2cam,
-        "rect2lidar": np.linalg.inv(velo2rect),
-        "lidar2rect": velo2rect,  # the frame of the label locations
-        "P2": _homogeneous(p2),  # 4x4: rectified camera 0 -> image_2 pixels
-    }
-
-
-# ---------------------------------------------------------------------------------------- boxes
-def kitti_camera_to_lidar_boxes(location: np.ndarray, dimensions: np.ndarray, rotation_y: np.ndarray,
-                                rect2lidar: np.ndarray) -> np.ndarray:
-    """KITTI label boxes (rectified camera frame) as nsmae boxes in the lidar frame.
-
-    Args:
-        location: (N, 3) bottom centre, rectified camera-0 frame, m.
-        dimensions: (N, 3) ``(h, w, l)``, m.
-        rotation_y: (N,) rad about the camera y axis.
-        rect2lidar: (4, 4) ``inv(R0_rect @ Tr_velo_to_cam)``.
-
-    Returns:
-        (N, 7) float64 ``(x, y, z, dx, dy, dz, yaw)``: the bottom centre mapped by
-        ``rect2lidar`` and lifted by h/2 along +z (geometric centre), ``(l, w, h)``,
-        ``yaw = -rotation_y - pi/2`` wrapped to [-pi, pi) (mmdetection3d's conversion).
-    """
-    location = np.asarray(location, np.float64).reshape(-1, 3)
-    dimensions = np.asarray(dimensions, np.float64).reshape(-1, 3)
-    ry = np.asarray(rotation_y, np.float64).reshape(-1)
-    t = np.asarray(rect2lidar, np.float64)
-    boxes = kitti_to_nsmae_boxes(location, dimensions, ry)  # sizes and yaw; its centre is in the camera frame
-    boxes[:, :3] = location @ t[:3, :3].T + t[:3, 3]
-    boxes[:, 2] += dimensions[:, 0] / 2
-    return boxes
-
-
+# ----------------------------------------------------------------------------------- difficulty
 def kitti_difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarray) -> np.ndarray:
     """KITTI difficulty per object: 0 easy, 1 moderate, 2 hard, -1 none (mmdetection3d's coding).
 
@@ -232,37 +163,6 @@ def kitti_difficulty(bbox: np.ndarray, occluded: np.ndarray, truncated: np.ndarr
         ok = (height > _MIN_HEIGHT[level]) & (occ <= _MAX_OCCLUSION[level]) & (trunc <= _MAX_TRUNCATION[level])
         diff[ok] = level
     return diff
-
-
-def kitti_anno_from_info(sample: dict) -> dict[str, np.ndarray]:
-    """The sample's full KITTI label (``annos.kitti``) as the dict :class:`KittiMetric` reads as ground truth.
-
-    Args:
-        sample: one entry of an info file's ``data_list`` written by :func:`convert_kitti`.
-
-    Returns:
-        The :func:`~nsmae.evaluation.kitti.read_kitti_label` layout (``name``, ``truncated``,
-        ``occluded``, ``alpha``, ``bbox``, ``dimensions`` (h, w, l), ``location``,
-        ``rotation_y``) as float64 / int64 / str arrays, ``DontCare`` rows included.
-
-    Raises:
-        DataError when the sample has no ``annos.kitti``.
-    """
-    kitti = sample.get("annos", {}).get("kitti")
-    if not isinstance(kitti, dict):
-        raise DataError(f"sample {sample.get('token', '?')!r} has no annos.kitti (not written by the KITTI "
-                        f"converter, or unlabelled)")
-    n = len(kitti["name"])
-    return {
-        "name": np.array([str(v) for v in kitti["name"]], dtype=str).reshape(n),
-        "truncated": np.asarray(kitti["truncated"], np.float64).reshape(n),
-        "occluded": np.asarray(kitti["occluded"], np.int64).reshape(n),
-        "alpha": np.asarray(kitti["alpha"], np.float64).reshape(n),
-        "bbox": np.asarray(kitti["bbox"], np.float64).reshape(n, 4),
-        "dimensions": np.asarray(kitti["dimensions"], np.float64).reshape(n, 3),
-        "location": np.asarray(kitti["location"], np.float64).reshape(n, 3),
-        "rotation_y": np.asarray(kitti["rotation_y"], np.float64).reshape(n),
-    }
 
 
 # --------------------------------------------------------------------------------------- points
@@ -482,8 +382,6 @@ def convert_kitti(root: str | os.PathLike, out_dir: str | os.PathLike, split: st
     Raises:
         DataError naming the file for a missing or malformed input file.
     """
-    from tqdm import tqdm
-
     root = Path(root)
     if not root.is_dir():
         raise DataError(f"KITTI root {root} is not a directory")

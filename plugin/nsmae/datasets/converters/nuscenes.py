@@ -10,7 +10,7 @@ writes one info file per official split (:mod:`.nusc_splits`, by scene name).
 
 The frame change
 ----------------
-Our lidar frame is x forward, y left, z up (CONVENTIONS.md); nuScenes'
+Our lidar frame is x forward, y left, z up (docs/conventions.md, "Frames"); nuScenes'
 LIDAR_TOP is x right, y forward, z up. Every quantity written is in OUR frame:
 boxes, velocities, ``cam2lidar``, ``lidar2ego`` (``= lidartop2ego @
 inv(sensor2lidar)``), each sweep's ``sensor2lidar`` and the map rasters. The
@@ -35,7 +35,7 @@ What each field is
   through both ego poses.
 - boxes: the sample's annotations whose category maps to a detection class
   (:data:`NAME_MAPPING`, mmdetection3d's ``NameMapping``; other categories are
-  left out, as the schema requires), in our lidar frame (:func:`~nsmae.datasets.nusc_format.global_boxes_to_lidar`:
+  left out, as the schema requires), in our lidar frame (:func:`~nsmae.structures.nuscenes.global_boxes_to_lidar`:
   ``dx`` = length = ``size[1]``, ``dy`` = width = ``size[0]``, yaw the
   heading of the box's x axis, the devkit's ``quaternion_yaw``); velocity as
   the devkit's ``box_velocity`` (:func:`annotation_velocities`) rotated into
@@ -51,12 +51,10 @@ What each field is
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 import struct
-import zipfile
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -65,10 +63,17 @@ from typing import Any
 import numpy as np
 
 from nsmae.datasets.infos import SUPPORTED_VERSIONS, check_relative_path, resolve_path, write_infos
-from nsmae.datasets.nusc_format import global_boxes_to_lidar, quaternion_to_rotmat
 from nsmae.errors import DataError
-from nsmae.fileio import atomic_open, json_safe
-from nsmae.structures import ATTRIBUTES, CLASSES, MAP_LAYERS, NUSCENES_CAMERAS, wrap_angle
+from nsmae.fileio import atomic_open, json_safe, npz_bytes
+from nsmae.structures import (
+    ATTRIBUTES,
+    CLASSES,
+    MAP_LAYERS,
+    NUSCENES_CAMERAS,
+    global_boxes_to_lidar,
+    quaternion_to_rotmat,
+    wrap_angle,
+)
 
 from .nusc_splits import version_splits
 
@@ -317,7 +322,8 @@ class MapExpansion:
                         for tok in tokens:
                             poly = polygons[tok]
                             rings = [self._rows(poly["exterior_node_tokens"], f"polygon {tok}")]
-                            rings += [self._rows(h["node_tokens"], f"polygon {tok} hole") for h in poly.get("holes", [])]
+                            rings += [self._rows(h["node_tokens"], f"polygon {tok} hole")
+                                      for h in poly.get("holes", [])]
                             if len(rings[0]) >= 3:
                                 geoms.append([r for r in rings if len(r) >= 3])
                 self._geoms[ours] = geoms
@@ -431,18 +437,6 @@ def find_map_expansion(root: str | os.PathLike, location: str) -> Path | None:
         if p.is_file():
             return p
     return None
-
-
-def _npz_bytes(**arrays: np.ndarray) -> bytes:
-    """``np.savez_compressed`` output with fixed zip timestamps (the same masks give the same bytes)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, arr in arrays.items():
-            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(info, "w") as f:
-                np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-    return buf.getvalue()
 
 
 # ------------------------------------------------------------------------------------------------ conversion
@@ -565,7 +559,7 @@ class _Converter:
             target = resolve_path(self.root, rel, "<converter>", "map.path")
             try:
                 with atomic_open(target, "wb") as f:
-                    f.write(_npz_bytes(masks=masks))
+                    f.write(npz_bytes(masks=masks))
             except OSError as e:
                 raise DataError(f"cannot write the map raster {target}: {e} (the rasters go under the data root; "
                                 f"make {self.root / self.map_dir} writable, or convert with --no-maps)") from e

@@ -63,7 +63,7 @@ from nsmae.datasets.mcap.tf_tree import TfTree
 from nsmae.errors import ConfigError, DataError
 from nsmae.pipelines import Compose
 from nsmae.registry import DATASETS
-from nsmae.structures import CLASSES, MAP_LAYERS
+from nsmae.structures import CLASSES, MAP_LAYERS, Geometry, camera_block, pose_block
 
 __all__ = ["McapDataset", "LidarConfig", "CameraConfig", "DEFAULT_FIELDS"]
 
@@ -299,6 +299,8 @@ class McapDataset(Dataset):
         chunk_cache_mb: decompressed chunks kept per file.
         test_mode: must be True (MCAP logs are unlabelled); accepted for config symmetry.
         scene_tokens: one scene token per file (default: the file stems).
+        geometry: the config's :class:`~nsmae.structures.Geometry`, handed down to each pipeline step that
+            takes it (range filter, voxelisation, depth targets).
     Raises:
         ConfigError for a malformed config; DataError naming the file for a missing topic (listing the topics
         that exist), a topic of the wrong type, a missing frame (listing the frames) or a missing TF path (naming
@@ -312,7 +314,8 @@ class McapDataset(Dataset):
                  tolerance: float = 0.05, tf_tolerance: float = 0.05, time_source: str = "header",
                  load_interval: int = 1, max_sweeps: int = 0, to_float32: bool = True,
                  index_cache: str | os.PathLike | None = "beside", chunk_cache_mb: float = 256.0,
-                 test_mode: bool = True, scene_tokens: Sequence[str] | None = None):
+                 test_mode: bool = True, scene_tokens: Sequence[str] | None = None,
+                 geometry: Geometry | Mapping | None = None):
         if not test_mode:
             raise ConfigError("McapDataset: test_mode=False asks for labels, but MCAP logs carry no 3D box labels; "
                               "use test_mode=True (pre-training, inference) or convert and label the data")
@@ -357,7 +360,8 @@ class McapDataset(Dataset):
             "point_features": self.point_features, "intensity_range": list(self.lidar.intensity_range),
             "cameras": list(self.cam_names), "split": "mcap",
         }
-        self.pipeline = Compose(pipeline or [])
+        self.geometry = None if geometry is None else Geometry.build(geometry, "McapDataset")
+        self.pipeline = Compose(pipeline or [], context={} if self.geometry is None else {"geometry": self.geometry})
 
     # ------------------------------------------------------------------------------------------ selection
     @property
@@ -595,14 +599,15 @@ class McapDataset(Dataset):
             lag = np.repeat(np.asarray(lags, np.float32), counts)[:, None]
             points = np.concatenate([points, lag], axis=1)
             feats.append("time_lag")
-        n = len(self.cameras)
-        k4 = np.tile(np.eye(4), (n, 1, 1))
-        cam2lidar = np.tile(np.eye(4), (n, 1, 1))
-        cam2ego = np.tile(np.eye(4), (n, 1, 1))
-        for c, cam in enumerate(fr["cameras"]):
-            k4[c, :3, :3] = cam["K"]
-            cam2lidar[c], cam2ego[c] = cam["cam2lidar"], cam["cam2ego"]
-        lidar2cam = np.linalg.inv(cam2lidar)
+        images = []
+        for c in fr["cameras"]:
+            img = c["image"]
+            scale = 255.0 if img.dtype == np.uint8 else 65535.0
+            if self.to_float32:
+                images.append(img.astype(np.float32) / scale)
+            else:
+                images.append(img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8))
+        shapes = np.array([im.shape[:2] for im in images], dtype=np.int64).reshape(-1, 2)
         res = {
             "sample_idx": index,
             "sample_token": f"{f.scene}_{rank:06d}",
@@ -624,30 +629,15 @@ class McapDataset(Dataset):
             "cam_frames": [c["frame"] for c in fr["cameras"]],
             "img_paths": [f"{f.path}#{c['topic']}@{c['log_time']}" for c in fr["cameras"]],
             "cam_timestamps": np.array([c["stamp_ns"] / 1e9 for c in fr["cameras"]], np.float64),
-            "cam_intrinsic": k4.astype(np.float32),
-            "cam2lidar": cam2lidar.astype(np.float32),
-            "lidar2cam": lidar2cam.astype(np.float32),
-            "lidar2img": (k4 @ lidar2cam).astype(np.float32),
-            "cam2ego": cam2ego.astype(np.float32),
-            "img_aug_matrix": np.tile(np.eye(4, dtype=np.float32), (n, 1, 1)),
-            "lidar_aug_matrix": np.eye(4, dtype=np.float32),
-            "lidar2ego": fr["lidar2ego"],
-            "ego2global": fr["ego2global"],
         }
-        res["ego_translation"] = res["ego2global"][:3, 3].copy()
-        images = []
-        for c in fr["cameras"]:
-            img = c["image"]
-            scale = 255.0 if img.dtype == np.uint8 else 65535.0
-            if self.to_float32:
-                images.append(img.astype(np.float32) / scale)
-            else:
-                images.append(img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8))
-        shapes = np.array([im.shape[:2] for im in images], dtype=np.int64).reshape(-1, 2)
+        cams = fr["cameras"]
+        res.update(camera_block([c["K"] for c in cams], [c["cam2lidar"] for c in cams], [c["cam2ego"] for c in cams],
+                                shapes))
+        res.update(pose_block(fr["lidar2ego"], fr["ego2global"]))
         if images:
             same = len({im.shape for im in images}) == 1
             res["img"] = np.stack(images) if same else images  # (N, H, W, 3)
-        res["img_shape"], res["ori_img_shape"], res["img_sizes"] = shapes, shapes.copy(), shapes.copy()
+        res["img_shape"], res["ori_img_shape"] = shapes, shapes.copy()
         return res
 
     def __getitem__(self, index: int) -> dict:

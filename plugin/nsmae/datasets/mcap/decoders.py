@@ -46,8 +46,8 @@ import cv2
 import numpy as np
 
 from nsmae.datasets.mcap.reader import ChannelInfo, SchemaInfo
-from nsmae.datasets.nusc_format import quaternion_to_rotmat
 from nsmae.errors import DataError
+from nsmae.structures import quaternion_to_rotmat
 
 __all__ = [
     "ChannelDecoder", "PointCloud", "ImageMsg", "CameraInfo", "Transform", "image_to_rgb", "decode_compressed",

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from nsmae.errors import DataError
+from nsmae.fileio import atomic_open
 
 __all__ = ["McapIndex", "SchemaInfo", "ChannelInfo", "TruncationReport", "MAGIC", "INDEX_SUFFIX"]
 
@@ -584,8 +585,6 @@ class McapIndex:
         for name, sub in self._extra.items():
             for k, v in sub.items():
                 arrays[f"x:{name}:{k}"] = v
-        from nsmae.fileio import atomic_open
-
         try:
             buf = io.BytesIO()
             np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)

@@ -21,7 +21,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from nsmae.datasets.mcap.decoders import Transform
+from nsmae.datasets.mcap.decoders import ChannelDecoder, Transform
 from nsmae.errors import DataError
 
 __all__ = ["TfTree", "slerp", "read_tf_tree"]
@@ -301,8 +301,6 @@ class TfTree:
 def read_tf_tree(index, dynamic_topics=None, static_topics=None, tolerance: float = 0.05) -> TfTree:
     """The TF tree of an :class:`~nsmae.datasets.mcap.reader.McapIndex` (``/tf`` and ``/tf_static`` by default,
     where present); every TF message is decoded (in file order)."""
-    from nsmae.datasets.mcap.decoders import ChannelDecoder
-
     dyn = list(dynamic_topics) if dynamic_topics is not None else [t for t in ("/tf",) if t in index.topic_channels]
     sta = list(static_topics) if static_topics is not None else [t for t in ("/tf_static",)
                                                                   if t in index.topic_channels]

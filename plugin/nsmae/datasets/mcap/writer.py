@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from nsmae.datasets.infos import load_infos, resolve_path
-from nsmae.datasets.nusc_format import rotmat_to_quaternion
 from nsmae.errors import DataError
+from nsmae.structures import rotmat_to_quaternion
 
 __all__ = ["Ros2McapWriter", "export_infos_to_mcap", "ROS2_MSGDEFS", "LIDAR_FRAME", "EGO_FRAME", "GLOBAL_FRAME"]
 

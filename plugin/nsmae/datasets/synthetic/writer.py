@@ -19,13 +19,11 @@ JSON infos are byte-identical for the same seed and settings.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import multiprocessing as mp
 import os
 import re
-import zipfile
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -44,7 +42,7 @@ from nsmae.datasets.synthetic.sensors import (
 )
 from nsmae.datasets.synthetic.world import EgoRoute, World, WorldConfig, generate_world
 from nsmae.errors import ConfigError
-from nsmae.fileio import atomic_open, atomic_write_text
+from nsmae.fileio import atomic_open, atomic_write_text, npz_bytes
 from nsmae.structures import CLASSES, MAP_LAYERS, wrap_angle
 
 __all__ = ["SyntheticConfig", "Scene", "build_scene", "render_frame", "generate_dataset", "FORMAT_VERSION"]
@@ -203,18 +201,6 @@ def _ego2global(scene: Scene, t: float) -> np.ndarray:
     return pose_matrix(x, y, 0.0, yaw)
 
 
-def _npz_bytes(**arrays) -> bytes:
-    """``np.savez_compressed`` output with fixed zip timestamps (byte-identical across runs)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, arr in arrays.items():
-            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(info, "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-    return buf.getvalue()
-
-
 def _write_bytes(path: Path, data: bytes) -> None:
     with atomic_open(path, "wb") as f:
         f.write(data)
@@ -336,7 +322,7 @@ def render_frame(config: SyntheticConfig, scene: int | Scene, frame: int, root: 
     masks = scene.world.rasterize(lidar2global, map_box, config.map_resolution)
     map_path = f"maps/{token}.npz"
     if root is not None:
-        _write_bytes(root / map_path, _npz_bytes(masks=masks))
+        _write_bytes(root / map_path, npz_bytes(masks=masks))
     if return_arrays:
         arrays["masks"] = masks
         arrays["actor_index"] = sel

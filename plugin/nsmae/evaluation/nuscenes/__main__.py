@@ -1,7 +1,7 @@
-"""``python -m nsmae.evaluation.nuscenes``: the command line of :mod:`nsmae.evaluation.nuscenes`."""
+"""``python -m nsmae.evaluation.nuscenes``: the command line of :mod:`nsmae.evaluation.nuscenes.cli`."""
 
 import sys
 
-from nsmae.evaluation.nuscenes import main
+from nsmae.evaluation.nuscenes.cli import main
 
 sys.exit(main())

@@ -14,16 +14,17 @@ from collections.abc import Mapping, Sequence
 
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.backbones.frozen import FreezeMixin
-from nsmae.models.norm import build_norm
+from nsmae.models.layers import BN2D_MMDET3D, build_norm
 from nsmae.registry import MODELS
 
 __all__ = ["SECOND", "make_norm2d"]
 
-def make_norm2d(norm_cfg: Mapping | None, channels: int, who: str) -> nn.BatchNorm2d:
-    """BatchNorm2d from ``dict(type='BN' | 'BN2d', eps=..., momentum=...)`` (mmdet3d's BEV default when None)."""
-    return build_norm(norm_cfg, channels, who, dims=2)
+def make_norm2d(norm_cfg: Mapping | None, channels: int, who: str) -> nn.Module:
+    """BatchNorm2d from ``dict(type='BN' | 'BN2d', eps=..., momentum=...)``; nn.Identity for None (no norm)."""
+    norm = build_norm(norm_cfg, channels, who, dims=2)
+    return nn.Identity() if norm is None else norm
 
 
 @MODELS.register_module()
@@ -35,7 +36,7 @@ class SECOND(FreezeMixin, nn.Module):
         out_channels: output channels of each block.
         layer_nums: number of extra stride-1 3x3 convs in each block.
         layer_strides: stride of each block's first conv.
-        norm_cfg: ``dict(type='BN', eps=1e-3, momentum=0.01)`` by default.
+        norm_cfg: ``dict(type='BN', eps=1e-3, momentum=0.01)`` by default; None: no norm.
         frozen: freeze all parameters and norm statistics.
     """
 
@@ -45,7 +46,7 @@ class SECOND(FreezeMixin, nn.Module):
         out_channels: Sequence[int] = (128, 128, 256),
         layer_nums: Sequence[int] = (3, 5, 5),
         layer_strides: Sequence[int] = (2, 2, 2),
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN2D_MMDET3D,
         frozen: bool = False,
     ):
         super().__init__()
@@ -89,7 +90,7 @@ class SECOND(FreezeMixin, nn.Module):
             One (B, out_channels[i], Y_i, X_i) map per block, ``Y_i = ceil(Y_{i-1} / layer_strides[i])``.
         """
         if x.dim() != 4 or x.shape[1] != self.in_channels:
-            raise DataError(f"SECOND: expected a (B, {self.in_channels}, Y, X) BEV map, got {tuple(x.shape)}")
+            raise ValueError(f"SECOND: expected a (B, {self.in_channels}, Y, X) BEV map, got {tuple(x.shape)}")
         outs = []
         for block in self.blocks:
             x = block(x)

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.backbones.frozen import FreezeMixin
 from nsmae.models.backbones.second import make_norm2d
+from nsmae.models.layers import BN2D_MMDET3D
 from nsmae.registry import MODELS
 
 __all__ = ["SECONDFPN"]
@@ -36,7 +37,7 @@ class SECONDFPN(FreezeMixin, nn.Module):
         in_channels: channels of each input map.
         out_channels: channels of each map after its up/down-sampling.
         upsample_strides: the factor per map (> 1 upsamples, < 1 downsamples).
-        norm_cfg: ``dict(type='BN', eps=1e-3, momentum=0.01)`` by default.
+        norm_cfg: ``dict(type='BN', eps=1e-3, momentum=0.01)`` by default; None: no norm.
         use_conv_for_no_stride: a factor of 1 uses a 1x1 conv (else a 1x1 transposed conv).
         frozen: freeze all parameters and norm statistics.
     """
@@ -46,7 +47,7 @@ class SECONDFPN(FreezeMixin, nn.Module):
         in_channels: Sequence[int] = (128, 128, 256),
         out_channels: Sequence[int] = (256, 256, 256),
         upsample_strides: Sequence[float] = (1, 2, 4),
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN2D_MMDET3D,
         use_conv_for_no_stride: bool = False,
         frozen: bool = False,
     ):
@@ -89,7 +90,7 @@ class SECONDFPN(FreezeMixin, nn.Module):
             (B, sum(out_channels), Y', X'), Y' = Y_i * upsample_strides[i] for every i.
         """
         if len(feats) != len(self.deblocks):
-            raise DataError(f"SECONDFPN: expected {len(self.deblocks)} input maps, got {len(feats)}")
+            raise ValueError(f"SECONDFPN: expected {len(self.deblocks)} input maps, got {len(feats)}")
         ups = [block(f) for block, f in zip(self.deblocks, feats)]
         if len({tuple(u.shape[2:]) for u in ups}) != 1:
             raise DataError(

@@ -11,11 +11,12 @@ so pre-trained weights load by key; ``decoder.*`` and ``heads.*`` are what fine-
 
 - ``boxes_3d`` (K, 9 or 7), ``scores_3d`` (K,), ``labels_3d`` (K,): lidar frame of the ORIGINAL sample
   (the inverse of ``batch['lidar_aug_matrix']`` is applied, so test-time augmentation cannot leak into
-  the boxes), CPU tensors;
-- ``nusc_boxes``: the nuScenes submission boxes (global frame) when the batch has ``sample_token``,
-  ``lidar2ego`` and ``ego2global`` and ``"nuscenes"`` is in ``box_formats``;
-- ``kitti_anno``: the KITTI label form (camera 0 of the sample) when ``"kitti"`` is in ``box_formats``;
+  the boxes), CPU tensors; labels index ``classes``;
 - ``masks_bev`` (C, Y, X) layer probabilities with a map head.
+
+Boxes leave a detector in the sample's lidar frame only: the benchmark forms (nuScenes submission boxes
+in the global frame, KITTI labels in the camera frame) are made by the metrics
+(:mod:`nsmae.evaluation.nuscenes`, :mod:`nsmae.evaluation.kitti`) from the batch's poses and calibration.
 """
 
 from __future__ import annotations
@@ -26,18 +27,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from nsmae.datasets.nusc_format import lidar_boxes_to_nusc
 from nsmae.errors import ConfigError, DataError
-from nsmae.evaluation.kitti import lidar_boxes_to_kitti_anno
 from nsmae.models.embedding import batch_size
-from nsmae.pipelines.transforms_3d import transform_boxes
 from nsmae.registry import MODELS
-from nsmae.structures import CLASSES, MAP_LAYERS
+from nsmae.structures import MAP_LAYERS, Geometry, require_classes, to_numpy, transform_boxes
 from nsmae.typing import Batch, Tensor
 
 __all__ = ["BEVDetector3D", "BEVFusion", "BEVDet", "CenterPoint", "VFFSECOND"]
-
-_FORMATS = ("nuscenes", "kitti")
 
 
 class BEVDecoder(nn.Module):
@@ -66,9 +62,11 @@ class BEVDetector3D(nn.Module):
         embedding: the embedding network config (``EmbeddingNetwork``).
         decoder: ``dict(backbone=..., neck=...)`` or None (the heads read the fused map).
         heads: ``dict(object=<detection head>, map=<BEVSegHead>)``, either optional (at least one).
-        classes: detection class names (labels index them; nuScenes names for ``"nuscenes"`` output).
+        classes: detection class names (labels index them).
         map_classes: the map layers of the ``map`` head.
-        box_formats: extra per-sample box forms to emit: ``"nuscenes"``, ``"kitti"``.
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the runner /
+            :func:`nsmae.apis.build_model`); the embedding's parts and the heads get it, so no part
+            restates a grid.
     """
 
     #: modalities the embedding must have (checked at build time)
@@ -79,9 +77,9 @@ class BEVDetector3D(nn.Module):
         embedding: Mapping,
         decoder: Mapping | None = None,
         heads: Mapping | None = None,
-        classes: Sequence[str] = CLASSES,
+        classes: Sequence[str] | None = None,
         map_classes: Sequence[str] = MAP_LAYERS,
-        box_formats: Sequence[str] = ("nuscenes",),
+        geometry: Geometry | Mapping | None = None,
     ):
         super().__init__()
         name = type(self).__name__
@@ -92,20 +90,21 @@ class BEVDetector3D(nn.Module):
         heads = {k: v for k, v in heads.items() if v is not None}
         if not heads:
             raise ConfigError(f"{name}: give at least one task head: heads=dict(object=..., map=...)")
-        bad = [f for f in box_formats if f not in _FORMATS]
-        if bad:
-            raise ConfigError(f"{name}: box_formats {bad} unknown; choose from {list(_FORMATS)}")
-        self.embedding = MODELS.build(embedding)
+        geo = {} if geometry is None else {"geometry": Geometry.build(geometry, name)}
+        self.geometry = geo.get("geometry")
+        self.embedding = MODELS.build(embedding, context=geo)
         for m in self.modalities:
             has = self.embedding.has_camera if m == "camera" else self.embedding.has_lidar
             if not has:
                 raise ConfigError(f"{name} needs a {m} branch in its embedding network "
                                   f"({'img_backbone + view_transform' if m == 'camera' else 'pts_* encoders'})")
         self.decoder = BEVDecoder(**(decoder or {}))
-        self.heads = nn.ModuleDict({k: MODELS.build(v) for k, v in heads.items()})
-        self.classes = tuple(classes)
+        if "object" in heads:
+            classes = require_classes(classes, f"{name} (its object head)")
+        self.classes = None if classes is None else tuple(classes)
+        head_ctx = {"object": {**geo, "classes": self.classes}, "map": {**geo, "map_classes": tuple(map_classes)}}
+        self.heads = nn.ModuleDict({k: MODELS.build(v, context=head_ctx[k]) for k, v in heads.items()})
         self.map_classes = tuple(map_classes)
-        self.box_formats = tuple(box_formats)
 
     # ------------------------------------------------------------------ features
     def extract_feat(self, batch: Batch) -> Tensor:
@@ -152,38 +151,20 @@ class BEVDetector3D(nn.Module):
         return results
 
     def _format_boxes(self, batch: Batch, i: int, det: Mapping) -> dict:
+        """Sample i's detections as CPU tensors in the lidar frame of the original sample.
+
+        The head predicts in the (test-time augmented) frame of its input; the inverse of
+        ``batch['lidar_aug_matrix'][i]`` (a similarity) maps the boxes back (:func:`nsmae.structures.transform_boxes`).
+        """
         boxes = det["boxes_3d"].detach().float().cpu()
         scores = det["scores_3d"].detach().float().cpu()
         labels = det["labels_3d"].detach().long().cpu()
         aug = batch.get("lidar_aug_matrix")
         if aug is not None and len(boxes):
-            inv = np.linalg.inv(np.asarray(_np(aug[i]), np.float64))
+            inv = np.linalg.inv(to_numpy(aug[i]))
             if not np.allclose(inv, np.eye(4)):
                 boxes = torch.from_numpy(transform_boxes(boxes.numpy().astype(np.float64), inv)).float()
-        out = {"boxes_3d": boxes, "scores_3d": scores, "labels_3d": labels}
-        if "nuscenes" in self.box_formats and all(k in batch for k in ("sample_token", "lidar2ego", "ego2global")):
-            out["nusc_boxes"] = lidar_boxes_to_nusc(boxes, scores, labels, batch["sample_token"][i],
-                                                    _np(batch["lidar2ego"][i]), _np(batch["ego2global"][i]),
-                                                    classes=self.classes)
-        if "kitti" in self.box_formats:
-            if "kitti_lidar2rect" in batch:  # a KITTI sample: the label frame and P2 from its calibration
-                lidar2rect, proj = _np(batch["kitti_lidar2rect"][i]), _np(batch["kitti_P2"][i])
-            elif "lidar2img" in batch and "lidar2cam" in batch:  # any other camera 0
-                lidar2rect, proj = _np(batch["lidar2cam"][i])[0], _np(batch["cam_intrinsic"][i])[0]
-            else:
-                raise DataError(f"{type(self).__name__}: KITTI output needs kitti_lidar2rect / kitti_P2 or the "
-                                f"camera matrices in the batch (it has {sorted(batch)})")
-            shape = batch.get("ori_img_shape", batch.get("img_sizes"))
-            shape = None if shape is None else _np(shape[i]).reshape(-1, 2)[0]
-            out["kitti_anno"] = lidar_boxes_to_kitti_anno(boxes.numpy(), scores.numpy(), labels.numpy(), self.classes,
-                                                          lidar2rect, proj, shape)
-        return out
-
-
-def _np(x) -> np.ndarray:
-    if torch.is_tensor(x):
-        return x.detach().cpu().double().numpy()
-    return np.asarray(x, np.float64)
+        return {"boxes_3d": boxes, "scores_3d": scores, "labels_3d": labels}
 
 
 @MODELS.register_module()
@@ -212,9 +193,6 @@ class CenterPoint(BEVDetector3D):
 class VFFSECOND(BEVDetector3D):
     """VFF (Li et al. 2022) with the SECOND head on KITTI: camera features fused into the voxel features
     (``VoxelImageFusion`` as the embedding's voxel encoder), sparse encoder, SECOND decoder, AnchorHead3D.
-    Emits KITTI label annotations by default."""
+    :class:`~nsmae.evaluation.kitti.KittiMetric` scores its boxes as KITTI labels."""
 
     modalities = ("lidar",)
-
-    def __init__(self, *args, box_formats: Sequence[str] = ("kitti",), **kwargs):
-        super().__init__(*args, box_formats=box_formats, **kwargs)

@@ -10,7 +10,8 @@ therefore loads as it is once its classifier is dropped::
 
 (with ``out_indices`` ending before stage 3 the later stages are not built: keep only the keys of
 ``encoder.state_dict()``). An mmdetection / BEVFusion detector checkpoint loads the same way after
-stripping its prefix (``backbone.`` or ``encoders.camera.backbone.``). Bottlenecks put the stride on the 3x3 conv (torchvision v1.5, mmdet
+stripping its prefix (``backbone.`` or ``encoders.camera.backbone.``). Bottlenecks put the stride on the 3x3 conv
+(torchvision v1.5, mmdet
 ``style='pytorch'``).
 """
 

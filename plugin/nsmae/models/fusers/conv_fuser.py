@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.backbones.frozen import FreezeMixin
 from nsmae.registry import MODELS
 
@@ -22,13 +22,15 @@ __all__ = ["ConcatFuser", "ConvFuser"]
 
 
 def _concat(inputs: Sequence[Tensor], in_channels: tuple[int, ...] | None, who: str) -> Tensor:
-    if isinstance(inputs, Tensor) or not inputs:
-        raise DataError(f"{who}: expected a non-empty list of (B, C_i, Y, X) BEV maps, got {type(inputs).__name__}")
+    if isinstance(inputs, Tensor):
+        raise TypeError(f"{who}: expected a non-empty list of (B, C_i, Y, X) BEV maps, got {type(inputs).__name__}")
+    if not inputs:
+        raise ValueError(f"{who}: expected a non-empty list of (B, C_i, Y, X) BEV maps, got {type(inputs).__name__}")
     shapes = [tuple(x.shape) for x in inputs]
     if any(len(s) != 4 for s in shapes) or len({(s[0],) + s[2:] for s in shapes}) != 1:
-        raise DataError(f"{who}: the BEV maps must be (B, C_i, Y, X) with the same B, Y and X, got {shapes}")
+        raise ValueError(f"{who}: the BEV maps must be (B, C_i, Y, X) with the same B, Y and X, got {shapes}")
     if in_channels is not None and tuple(s[1] for s in shapes) != in_channels:
-        raise DataError(f"{who}: expected channels {list(in_channels)}, got maps of shapes {shapes}")
+        raise ValueError(f"{who}: expected channels {list(in_channels)}, got maps of shapes {shapes}")
     return torch.cat(list(inputs), dim=1)  # (B, sum C_i, Y, X)
 
 

@@ -44,7 +44,7 @@ BEV maps are ``(B, C, Y, X)``: rows along lidar y, columns along x, origin at ``
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -53,8 +53,9 @@ from torch import nn
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.heads.bev_seg_head import sigmoid_focal_loss
 from nsmae.ops.box_iou import box_iou_rotated_bev
+from nsmae.ops.nms import nms_rotated_bev
 from nsmae.registry import MODELS
-from nsmae.structures import KITTI_CLASSES, wrap_angle
+from nsmae.structures import Geometry, require_classes, wrap_angle
 from nsmae.typing import Tensor
 
 __all__ = [
@@ -226,9 +227,9 @@ class AnchorHead3D(nn.Module):
         loss_dir_weight: direction cross-entropy weight.
         nms_pre, score_thr, nms_thr, max_num: test settings (candidates before NMS, class score threshold,
             rotated BEV NMS IoU, boxes kept per sample).
-        point_cloud_range, voxel_size, out_size_factor: optional: the detector's grid; when given, the
-            anchor x / y ranges must equal ``point_cloud_range``'s and (with the other two) the input map
-            must be ``(Y, X) = extent / (voxel_size * out_size_factor)``.
+        geometry, out_size_factor: optional: the detector's :class:`~nsmae.structures.Geometry` (handed down)
+            and the map's stride in voxels; when given, the anchor x / y ranges must equal the geometry's BEV
+            range and (with ``out_size_factor``) the input map must be ``geometry.bev_shape(out_size_factor)``.
 
     ``forward(feats)`` takes the BEV map ``(B, C, Y, X)`` (or a sequence whose first item is it) and returns
     ``{"cls_score": (B, A * num_classes, Y, X), "bbox_pred": (B, A * 7, Y, X), "dir_cls_pred": (B, A * 2, Y, X)}``
@@ -240,7 +241,7 @@ class AnchorHead3D(nn.Module):
     def __init__(
         self,
         in_channels: int,
-        classes: Sequence[str] = KITTI_CLASSES,
+        classes: Sequence[str] | None = None,
         anchor_ranges: Sequence[Sequence[float]] = KITTI_ANCHOR_RANGES,
         anchor_sizes: Sequence[Sequence[float]] = KITTI_ANCHOR_SIZES,
         anchor_rotations: Sequence[float] = (0.0, math.pi / 2),
@@ -261,12 +262,11 @@ class AnchorHead3D(nn.Module):
         score_thr: float = 0.1,
         nms_thr: float = 0.01,
         max_num: int = 50,
-        point_cloud_range: Sequence[float] | None = None,
-        voxel_size: Sequence[float] | None = None,
+        geometry: Geometry | Mapping | None = None,
         out_size_factor: int | None = None,
     ):
         super().__init__()
-        self.classes = tuple(str(c) for c in classes)
+        self.classes = require_classes(classes, "AnchorHead3D")
         self.num_classes = len(self.classes)
         if self.num_classes == 0:
             raise ConfigError("AnchorHead3D: classes is empty")
@@ -298,7 +298,8 @@ class AnchorHead3D(nn.Module):
                                       self.num_classes)
         for c, (p, n) in enumerate(zip(self.pos_iou_thr, self.neg_iou_thr)):
             if not 0 <= n <= p <= 1:
-                raise ConfigError(f"AnchorHead3D: class {self.classes[c]!r} needs 0 <= neg_iou_thr <= pos_iou_thr <= 1, "
+                raise ConfigError(f"AnchorHead3D: class {self.classes[c]!r} needs 0 <= neg_iou_thr <= pos_iou_thr "
+                                  f"<= 1, "
                                   f"got neg {n}, pos {p}")
         self.dir_offset = float(dir_offset)
         self.dir_limit_offset = float(dir_limit_offset)
@@ -314,18 +315,16 @@ class AnchorHead3D(nn.Module):
             int(max_num)
 
         self.expected_size = None
-        if point_cloud_range is not None:
-            pcr = [float(v) for v in point_cloud_range]
-            if len(pcr) != 6:
-                raise ConfigError(f"AnchorHead3D: point_cloud_range must have 6 values, got {pcr}")
+        if geometry is not None:
+            geometry = Geometry.build(geometry, "AnchorHead3D")
+            pcr = list(geometry.point_cloud_range)
             for c, r in enumerate(ranges):
                 if any(abs(r[k] - pcr[k]) > 1e-6 for k in (0, 1, 3, 4)):
                     raise ConfigError(
                         f"AnchorHead3D: the anchor range of {self.classes[c]!r} {r} must span the BEV grid: its x / y "
                         f"bounds must equal point_cloud_range {pcr} (x0, y0, x1, y1) so anchors sit at cell centres")
-            if voxel_size is not None and out_size_factor is not None:
-                step_x, step_y = float(voxel_size[0]) * out_size_factor, float(voxel_size[1]) * out_size_factor
-                self.expected_size = (round((pcr[4] - pcr[1]) / step_y), round((pcr[3] - pcr[0]) / step_x))
+            if out_size_factor is not None:
+                self.expected_size = geometry.bev_shape(out_size_factor)
 
         self.conv_cls = nn.Conv2d(in_channels, self.num_anchors * self.num_classes, 1)
         self.conv_reg = nn.Conv2d(in_channels, self.num_anchors * self.box_code_size, 1)
@@ -347,11 +346,12 @@ class AnchorHead3D(nn.Module):
         """Raw predictions on a ``(B, C, Y, X)`` BEV map (rows along y, columns along x)."""
         if isinstance(feats, (list, tuple)):
             if not feats:
-                raise DataError("AnchorHead3D: feats is an empty sequence")
+                raise ValueError("AnchorHead3D: feats is an empty sequence")
             feats = feats[0]
         if not isinstance(feats, Tensor) or feats.dim() != 4 or feats.shape[1] != self.conv_cls.in_channels:
             got = tuple(feats.shape) if isinstance(feats, Tensor) else type(feats).__name__
-            raise DataError(f"AnchorHead3D: feats must be a (B, {self.conv_cls.in_channels}, Y, X) BEV map, got {got}")
+            error = ValueError if isinstance(feats, Tensor) else TypeError
+            raise error(f"AnchorHead3D: feats must be a (B, {self.conv_cls.in_channels}, Y, X) BEV map, got {got}")
         if self.expected_size is not None and tuple(feats.shape[-2:]) != self.expected_size:
             raise DataError(f"AnchorHead3D: the BEV map is {tuple(feats.shape[-2:])} (Y, X) but point_cloud_range, "
                             f"voxel_size and out_size_factor give {self.expected_size}")
@@ -361,15 +361,17 @@ class AnchorHead3D(nn.Module):
     # ------------------------------------------------------------------ targets
     def _check_gt(self, gt_bboxes_3d, gt_labels_3d, batch: int) -> None:
         if len(gt_bboxes_3d) != batch or len(gt_labels_3d) != batch:
-            raise DataError(f"AnchorHead3D: expected {batch} gt_bboxes_3d / gt_labels_3d (one per sample), got "
-                            f"{len(gt_bboxes_3d)} and {len(gt_labels_3d)}")
+            raise ValueError(f"AnchorHead3D: expected {batch} gt_bboxes_3d / gt_labels_3d (one per sample), got "
+                             f"{len(gt_bboxes_3d)} and {len(gt_labels_3d)}")
         for b, (boxes, labels) in enumerate(zip(gt_bboxes_3d, gt_labels_3d)):
             if not isinstance(boxes, Tensor) or boxes.dim() != 2 or boxes.shape[1] < 7:
                 got = tuple(boxes.shape) if isinstance(boxes, Tensor) else type(boxes).__name__
-                raise DataError(f"AnchorHead3D: gt_bboxes_3d[{b}] must be (M, >=7) (x, y, z, dx, dy, dz, yaw), got {got}")
+                raise DataError(f"AnchorHead3D: gt_bboxes_3d[{b}] must be (M, >=7) (x, y, z, dx, dy, dz, yaw), "
+                                f"got {got}")
             if not isinstance(labels, Tensor) or labels.shape != boxes.shape[:1] or labels.is_floating_point():
                 got = (labels.dtype, tuple(labels.shape)) if isinstance(labels, Tensor) else type(labels).__name__
-                raise DataError(f"AnchorHead3D: gt_labels_3d[{b}] must be an integer ({boxes.shape[0]},) tensor, got {got}")
+                raise DataError(f"AnchorHead3D: gt_labels_3d[{b}] must be an integer ({boxes.shape[0]},) tensor, "
+                                f"got {got}")
             if labels.numel() and int(labels.max()) >= self.num_classes:
                 raise DataError(f"AnchorHead3D: gt_labels_3d[{b}] has label {int(labels.max())} but the head has "
                                 f"{self.num_classes} classes {list(self.classes)}")
@@ -430,7 +432,7 @@ class AnchorHead3D(nn.Module):
         """``(B, A_all, C)`` logits, ``(B, A_all, 7)`` deltas, ``(B, A_all, 2)`` direction logits."""
         for key in ("cls_score", "bbox_pred", "dir_cls_pred"):
             if key not in preds:
-                raise DataError(f"AnchorHead3D: preds lacks {key!r} (pass the dict forward() returned)")
+                raise ValueError(f"AnchorHead3D: preds lacks {key!r} (pass the dict forward() returned)")
         batch = preds["cls_score"].shape[0]
         cls = preds["cls_score"].permute(0, 2, 3, 1).reshape(batch, -1, self.num_classes)
         reg = preds["bbox_pred"].permute(0, 2, 3, 1).reshape(batch, -1, self.box_code_size)
@@ -514,7 +516,6 @@ class AnchorHead3D(nn.Module):
             per sample ``{"boxes_3d": (K, 7), "scores_3d": (K,), "labels_3d": (K,) long}``, at most
             ``max_num`` boxes in descending score order.
         """
-        from nsmae.ops.nms import nms_rotated_bev  # the NMS module is optional at import time
 
         results = []
         for cand in self.decode(preds):

@@ -21,9 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from nsmae.errors import ConfigError, DataError
-from nsmae.models.norm import build_norm
+from nsmae.models.layers import BN2D_MMDET3D, build_norm
 from nsmae.registry import MODELS
-from nsmae.structures import MAP_LAYERS
+from nsmae.structures import MAP_LAYERS, Geometry
 from nsmae.typing import Tensor
 
 __all__ = ["BEVSegHead", "sigmoid_focal_loss"]
@@ -50,60 +50,52 @@ class BEVSegHead(nn.Module):
 
     Args:
         in_channels: channels of the input BEV map.
-        input_range: ``[x_min, y_min, x_max, y_max]`` (m) that the input map covers (the detector's
-            ``point_cloud_range[[0, 1, 3, 4]]``).
-        output_range: ``[x_min, y_min, x_max, y_max]`` of the output grid (BEVFusion: [-50, -50, 50, 50]).
-        resolution: output cell size (m).
-        classes: the map layers, in channel order.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector): the input map
+            covers its BEV range; the output grid is its ``map_range`` (BEVFusion: [-50, -50, 50, 50]) at
+            ``map_resolution`` (m).
+        map_classes: the map layers, in channel order.
         channels: hidden channels of the conv layers.
         num_convs: 3x3 conv-BN-ReLU layers before the 1x1 classifier.
         loss: ``'focal'`` or ``'bce'``.
         loss_weight: weight of every layer's term.
         alpha, gamma: focal loss parameters.
-        norm_cfg: BatchNorm2d config (``nsmae.models.norm.build_norm``).
+        norm_cfg: norm of the conv layers (:func:`nsmae.models.layers.build_norm`; mmdet3d's BN, eps 1e-3,
+            momentum 0.01, by default; None: no norm).
     """
 
     def __init__(
         self,
         in_channels: int,
-        input_range: Sequence[float],
-        output_range: Sequence[float] = (-50.0, -50.0, 50.0, 50.0),
-        resolution: float = 0.5,
-        classes: Sequence[str] = MAP_LAYERS,
+        geometry: Geometry | Mapping | None = None,
+        map_classes: Sequence[str] = MAP_LAYERS,
         channels: int = 64,
         num_convs: int = 2,
         loss: str = "focal",
         loss_weight: float = 1.0,
         alpha: float = 0.25,
         gamma: float = 2.0,
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN2D_MMDET3D,
     ):
         super().__init__()
-        if len(input_range) != 4 or len(output_range) != 4:
-            raise ConfigError(f"BEVSegHead: input_range and output_range are [x_min, y_min, x_max, y_max], got "
-                              f"{list(input_range)} and {list(output_range)}")
         if loss not in ("focal", "bce"):
             raise ConfigError(f"BEVSegHead: loss must be 'focal' or 'bce', got {loss!r}")
-        nx = (output_range[2] - output_range[0]) / resolution
-        ny = (output_range[3] - output_range[1]) / resolution
-        if resolution <= 0 or abs(nx - round(nx)) > 1e-6 or abs(ny - round(ny)) > 1e-6:
-            raise ConfigError(f"BEVSegHead: output_range {list(output_range)} is not a whole number of "
-                              f"{resolution} m cells")
+        geometry = Geometry.build(geometry, "BEVSegHead")
         self.in_channels = int(in_channels)
-        self.input_range = [float(v) for v in input_range]
-        self.output_range = [float(v) for v in output_range]
-        self.resolution = float(resolution)
-        self.grid_size = (int(round(ny)), int(round(nx)))  # (Y, X)
-        self.classes = tuple(classes)
+        self.input_range = list(geometry.bev_range)
+        self.output_range = list(geometry.map_range)
+        self.resolution = geometry.map_resolution
+        self.grid_size = geometry.map_shape  # (Y, X)
+        self.map_classes = tuple(map_classes)
         self.loss_type, self.loss_weight, self.alpha, self.gamma = loss, float(loss_weight), float(alpha), float(gamma)
         layers: list[nn.Module] = []
         c = self.in_channels
         for _ in range(num_convs):
+            norm = build_norm(norm_cfg, channels, "BEVSegHead", dims=2)
             layers += [nn.Conv2d(c, channels, 3, padding=1, bias=False),
-                       build_norm(norm_cfg, channels, "BEVSegHead", dims=2), nn.ReLU(inplace=True)]
+                       nn.Identity() if norm is None else norm, nn.ReLU(inplace=True)]
             c = channels
         self.convs = nn.Sequential(*layers)
-        self.classifier = nn.Conv2d(c, len(self.classes), 1)
+        self.classifier = nn.Conv2d(c, len(self.map_classes), 1)
         # Sample positions of the output cell centres in grid_sample's [-1, 1] coordinates of the input map.
         x0, y0, x1, y1 = self.input_range
         ox, oy = self.output_range[0], self.output_range[1]
@@ -117,7 +109,7 @@ class BEVSegHead(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """(B, in_channels, Y_in, X_in) BEV features -> (B, C, Y, X) logits on the output grid."""
         if x.dim() != 4 or x.shape[1] != self.in_channels:
-            raise DataError(f"BEVSegHead: expected a (B, {self.in_channels}, Y, X) BEV map, got {tuple(x.shape)}")
+            raise ValueError(f"BEVSegHead: expected a (B, {self.in_channels}, Y, X) BEV map, got {tuple(x.shape)}")
         grid = self.sample_grid.to(x.dtype).unsqueeze(0).expand(x.shape[0], -1, -1, -1)
         x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return self.classifier(self.convs(x))
@@ -136,9 +128,10 @@ class BEVSegHead(nn.Module):
         target = gt_masks.to(device=logits.device, dtype=logits.dtype)
         if target.shape != logits.shape:
             raise DataError(f"BEVSegHead: gt_masks_bev has shape {tuple(target.shape)} but the head predicts "
-                            f"{tuple(logits.shape)} (B, {len(self.classes)} layers {list(self.classes)}, Y, X) for "
-                            f"output_range {self.output_range} at {self.resolution} m; give LoadMapMasks the same "
-                            f"bev_range and resolution")
+                            f"{tuple(logits.shape)} (B, {len(self.map_classes)} layers {list(self.map_classes)}, "
+                            f"Y, X) for output_range {self.output_range} at {self.resolution} m; LoadMapMasks must "
+                            f"give the same map grid (both follow the config's geometry.map_range / "
+                            f"map_resolution)")
         if self.loss_type == "focal":
             per = sigmoid_focal_loss(logits, target, self.alpha, self.gamma)
         else:
@@ -149,7 +142,7 @@ class BEVSegHead(nn.Module):
             v = valid.to(device=logits.device, dtype=logits.dtype)
             v = v.unsqueeze(1).expand_as(per) if v.dim() == 3 else v.expand_as(per)
             per_class = (per * v).sum(dim=(0, 2, 3)) / v.sum(dim=(0, 2, 3)).clamp(min=1.0)
-        return {f"loss_seg_{name}": self.loss_weight * per_class[i] for i, name in enumerate(self.classes)}
+        return {f"loss_seg_{name}": self.loss_weight * per_class[i] for i, name in enumerate(self.map_classes)}
 
     @torch.no_grad()
     def predict(self, logits: Tensor) -> Tensor:

@@ -45,10 +45,11 @@ from torch import nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.heads.gaussian import draw_gaussians, gaussian_focal_loss, gaussian_radius
-from nsmae.models.norm import build_norm
+from nsmae.models.heads.utils import merge_cfg
+from nsmae.models.layers import BN2D_MMDET3D, BN2D_TORCH, RELU_INPLACE, ConvModule
 from nsmae.ops.nms import circle_nms, nms_rotated_bev
 from nsmae.registry import MODELS
-from nsmae.structures import CLASSES, wrap_angle
+from nsmae.structures import Geometry, require_classes, wrap_angle
 from nsmae.typing import Tensor
 
 __all__ = ["CenterHead", "SeparateHead", "gaussian_focal_loss"]
@@ -58,7 +59,7 @@ _REG_HEADS = {"reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2}
 
 _TRAIN_DEFAULTS = dict(gaussian_overlap=0.1, min_radius=2, max_objs=500, code_weights=None)
 _TEST_DEFAULTS = dict(
-    post_center_limit_range=(-61.2, -61.2, -10.0, 61.2, 61.2, 10.0), max_per_img=500, max_pool_nms=False,
+    post_center_limit_range="geometry", max_per_img=500, max_pool_nms=False,
     score_threshold=0.1, pre_max_size=1000, post_max_size=83, nms_type="rotate", nms_thr=0.2,
     min_radius=(4, 12, 10, 1, 0.85, 0.175),
 )
@@ -72,21 +73,6 @@ def _gather_cells(maps: Tensor, cell: Tensor) -> Tensor:
     return m.gather(2, cell[:, None, :].expand(-1, m.shape[1], -1)).transpose(1, 2)
 
 
-class _ConvModule(nn.Module):
-    """Conv2d (no bias) -> BatchNorm2d -> ReLU, named (``conv``, ``bn``) and kaiming-initialised as mmcv's
-    ConvModule, so that mmdet3d checkpoint keys match."""
-
-    def __init__(self, c_in: int, c_out: int, kernel: int, norm_cfg: Mapping | None, who: str):
-        super().__init__()
-        self.conv = nn.Conv2d(c_in, c_out, kernel, padding=kernel // 2, bias=False)
-        self.bn = build_norm(norm_cfg, c_out, who, dims=2)
-        self.activate = nn.ReLU(inplace=True)
-        nn.init.kaiming_normal_(self.conv.weight, mode="fan_out", nonlinearity="relu")
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.activate(self.bn(self.conv(x)))
-
-
 class SeparateHead(nn.Module):
     """One small conv branch per output of a task (mmdet3d's ``SeparateHead``).
 
@@ -97,18 +83,20 @@ class SeparateHead(nn.Module):
         head_conv: hidden channels of the branches.
         final_kernel: kernel size of every conv of the branches.
         init_bias: initial bias of the ``heatmap`` branch's last conv (-2.19: a prior probability of 0.1).
-        norm_cfg: ``nsmae.models.norm.build_norm`` config of the hidden layers.
+        norm_cfg: norm of the hidden layers (:func:`nsmae.models.layers.build_norm`; mmdet3d's BN, eps 1e-3,
+            momentum 0.01, by default; None: no norm, the convs get a bias).
     """
 
     def __init__(self, in_channels: int, heads: Mapping[str, tuple[int, int]], head_conv: int = 64,
-                 final_kernel: int = 3, init_bias: float = -2.19, norm_cfg: Mapping | None = None):
+                 final_kernel: int = 3, init_bias: float = -2.19, norm_cfg: Mapping | None = BN2D_MMDET3D):
         super().__init__()
         self.heads = dict(heads)
         for name, (out_channels, num_conv) in self.heads.items():
             layers: list[nn.Module] = []
             c_in = in_channels
             for _ in range(num_conv - 1):
-                layers.append(_ConvModule(c_in, head_conv, final_kernel, norm_cfg, f"CenterHead.{name}"))
+                layers.append(ConvModule(c_in, head_conv, final_kernel, padding=final_kernel // 2, norm_cfg=norm_cfg,
+                                         act_cfg=RELU_INPLACE, where=f"CenterHead.{name}"))
                 c_in = head_conv
             last = nn.Conv2d(c_in, out_channels, final_kernel, padding=final_kernel // 2, bias=True)
             if name == "heatmap":
@@ -122,19 +110,6 @@ class SeparateHead(nn.Module):
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """(B, C, Y, X) -> ``{name: (B, out_channels, Y, X)}``."""
         return {name: getattr(self, name)(x) for name in self.heads}
-
-
-def _merge(defaults: Mapping, given: Mapping | None, what: str) -> dict:
-    cfg = dict(defaults)
-    if given is None:
-        return cfg
-    if not isinstance(given, Mapping):
-        raise ConfigError(f"CenterHead: {what} must be a dict, got {type(given).__name__}")
-    unknown = set(given) - set(defaults)
-    if unknown:
-        raise ConfigError(f"CenterHead: unknown {what} keys {sorted(unknown)}; accepted: {sorted(defaults)}")
-    cfg.update(given)
-    return cfg
 
 
 def _loss_cfg(cfg: Mapping | None, kind: str, defaults: Mapping[str, float]) -> dict:
@@ -164,7 +139,7 @@ class CenterHead(nn.Module):
         in_channels: channels of the input BEV map (an int, or a one-element list as mmdet3d configs write it).
         tasks: ``[dict(class_names=[...]), ...]``: the class groups, one heatmap per group; every name must be
             in ``classes`` and in at most one task.
-        classes: the detector's class list; labels index into it (nuScenes' ten by default).
+        classes: the detector's class list (handed down from the config's ``class_names``); labels index it.
         common_heads: ``{name: (channels, num_conv)}`` of the regression branches, from ``reg`` (2),
             ``height`` (1), ``dim`` (3), ``rot`` (2) (all four required) and ``vel`` (2, optional: without it
             boxes have 7 columns and velocity is not regressed).
@@ -172,37 +147,39 @@ class CenterHead(nn.Module):
         head_conv: hidden channels of the branches.
         num_heatmap_convs: conv layers of the heatmap branch.
         final_kernel: kernel size of the branch convs (3 in CenterPoint's configs).
-        point_cloud_range: ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres).
-        voxel_size: ``[vx, vy, vz]`` (metres); the map cell is ``voxel_size[:2] * out_size_factor``.
-        out_size_factor: the input map's stride in voxels.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector); the map cell
+            is ``voxel_size[:2] * out_size_factor``.
+        out_size_factor: the input map's stride in voxels (it must divide the voxel grid).
         train_cfg: ``gaussian_overlap`` (0.1), ``min_radius`` (2, cells), ``max_objs`` (500 per task and sample),
             ``code_weights`` (L1 weights of the 10 (or 8 without ``vel``) code entries; default 1 and 0.2 for
             the velocity).
-        test_cfg: ``post_center_limit_range`` (6 numbers or None), ``max_per_img`` (top-k per task, 500),
+        test_cfg: ``post_center_limit_range`` (6 numbers, None for no limit, or ``"geometry"``: the BEV range
+            grown by 8 m, z in [-10, 10] m, :meth:`~nsmae.structures.Geometry.limit_range`), ``max_per_img``
+            (top-k per task, 500),
             ``max_pool_nms`` (False), ``score_threshold`` (0.1), ``pre_max_size`` (1000), ``post_max_size`` (83
             per task), ``nms_type`` ('rotate' or 'circle'), ``nms_thr`` (BEV IoU, a float or one per task,
             0.2), ``min_radius`` (circle NMS, squared metres, one per task).
         loss_cls: ``dict(type='GaussianFocalLoss', loss_weight=1.0[, alpha=2, gamma=4])``.
         loss_bbox: ``dict(type='L1Loss', loss_weight=0.25)``.
-        norm_cfg: BatchNorm2d config for ``nsmae.models.norm.build_norm`` (mmdet3d's head default: eps 1e-5,
-            momentum 0.1).
+        norm_cfg: norm of the shared and hidden convs (:func:`nsmae.models.layers.build_norm`; mmdet3d's head
+            default BatchNorm2d, eps 1e-5, momentum 0.1; None: no norm).
         init_bias: initial heatmap logit (-2.19).
     """
 
-    def __init__(self, in_channels: int | Sequence[int], tasks: Sequence[Mapping], classes: Sequence[str] = CLASSES,
+    def __init__(self, in_channels: int | Sequence[int], tasks: Sequence[Mapping],
+                 classes: Sequence[str] | None = None,
                  common_heads: Mapping[str, Sequence[int]] | None = None, share_conv_channel: int = 64,
                  head_conv: int = 64, num_heatmap_convs: int = 2, final_kernel: int = 3,
-                 point_cloud_range: Sequence[float] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0),
-                 voxel_size: Sequence[float] = (0.075, 0.075, 0.2), out_size_factor: int = 8,
+                 geometry: Geometry | Mapping | None = None, out_size_factor: int = 8,
                  train_cfg: Mapping | None = None, test_cfg: Mapping | None = None,
                  loss_cls: Mapping | None = None, loss_bbox: Mapping | None = None,
-                 norm_cfg: Mapping | None = None, init_bias: float = -2.19):
+                 norm_cfg: Mapping | None = BN2D_TORCH, init_bias: float = -2.19):
         super().__init__()
         if isinstance(in_channels, Sequence):
             if len(in_channels) != 1:
                 raise ConfigError(f"CenterHead: in_channels must be an int (one BEV map), got {in_channels!r}")
             in_channels = in_channels[0]
-        self.classes = tuple(classes)
+        self.classes = require_classes(classes, "CenterHead")
         self._init_tasks(tasks)
         heads = dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2)) if common_heads is None else \
             dict(common_heads)
@@ -212,23 +189,16 @@ class CenterHead(nn.Module):
         self.box_dim = 9 if self.with_velocity else 7
         self._reg_names = [n for n in _REG_HEADS if n in heads]
 
-        if len(point_cloud_range) != 6 or len(voxel_size) != 3:
-            raise ConfigError(f"CenterHead: point_cloud_range needs 6 numbers and voxel_size 3, got "
-                              f"{list(point_cloud_range)} and {list(voxel_size)}")
         if not isinstance(out_size_factor, int) or out_size_factor < 1:
             raise ConfigError(f"CenterHead: out_size_factor must be a positive int, got {out_size_factor!r}")
-        self.point_cloud_range = [float(v) for v in point_cloud_range]
-        self.voxel_size = [float(v) for v in voxel_size]
+        self.geometry = Geometry.build(geometry, "CenterHead")
+        self.point_cloud_range = list(self.geometry.point_cloud_range)
+        self.voxel_size = list(self.geometry.voxel_size)
         self.out_size_factor = out_size_factor
-        grid = [round((self.point_cloud_range[3 + k] - self.point_cloud_range[k]) / self.voxel_size[k])
-                for k in range(2)]
         #: (Y, X) cells of the map the head expects (mmdet3d: grid_size[:2] // out_size_factor).
-        self.feature_size = (grid[1] // out_size_factor, grid[0] // out_size_factor)
-        if min(self.feature_size) < 1:
-            raise ConfigError(f"CenterHead: the BEV grid {grid} (X, Y) is smaller than out_size_factor "
-                              f"{out_size_factor}")
+        self.feature_size = self.geometry.bev_shape(out_size_factor)
 
-        self.train_cfg = _merge(_TRAIN_DEFAULTS, train_cfg, "train_cfg")
+        self.train_cfg = merge_cfg(_TRAIN_DEFAULTS, train_cfg, "train_cfg", "CenterHead")
         if self.train_cfg["code_weights"] is None:
             self.train_cfg["code_weights"] = [1.0] * 8 + ([0.2, 0.2] if self.with_velocity else [])
         if len(self.train_cfg["code_weights"]) != self.code_size:
@@ -239,14 +209,15 @@ class CenterHead(nn.Module):
             raise ConfigError(f"CenterHead: train_cfg.max_objs must be >= 1, got {self.train_cfg['max_objs']!r}")
         self.register_buffer("code_weights", torch.tensor(self.train_cfg["code_weights"], dtype=torch.float32),
                              persistent=False)
-        self.test_cfg = _merge(_TEST_DEFAULTS, test_cfg, "test_cfg")
+        self.test_cfg = merge_cfg(_TEST_DEFAULTS, test_cfg, "test_cfg", "CenterHead")
+        if self.test_cfg["post_center_limit_range"] == "geometry":
+            self.test_cfg["post_center_limit_range"] = self.geometry.limit_range()
         self._check_test_cfg()
         self.loss_cls_cfg = _loss_cfg(loss_cls, "GaussianFocalLoss", dict(loss_weight=1.0, alpha=2.0, gamma=4.0))
         self.loss_bbox_cfg = _loss_cfg(loss_bbox, "L1Loss", dict(loss_weight=0.25))
 
-        if norm_cfg is None:
-            norm_cfg = dict(type="BN2d", eps=1e-5, momentum=0.1)
-        self.shared_conv = _ConvModule(in_channels, share_conv_channel, 3, norm_cfg, "CenterHead.shared_conv")
+        self.shared_conv = ConvModule(in_channels, share_conv_channel, 3, padding=1, norm_cfg=norm_cfg,
+                                      act_cfg=RELU_INPLACE, where="CenterHead.shared_conv")
         self.task_heads = nn.ModuleList()
         for names in self.task_class_names:
             task_heads = {k: tuple(v) for k, v in heads.items()}
@@ -326,16 +297,16 @@ class CenterHead(nn.Module):
         """
         if not isinstance(feats, Tensor):
             if len(feats) != 1:
-                raise DataError(f"CenterHead: expected one BEV map, got {len(feats)} maps")
+                raise ValueError(f"CenterHead: expected one BEV map, got {len(feats)} maps")
             feats = feats[0]
         if feats.dim() != 4:
-            raise DataError(f"CenterHead: expected a (B, C, Y, X) BEV map, got shape {tuple(feats.shape)}")
+            raise ValueError(f"CenterHead: expected a (B, C, Y, X) BEV map, got shape {tuple(feats.shape)}")
         x = self.shared_conv(feats)
         return [head(x) for head in self.task_heads]
 
     def _check_preds(self, preds: Sequence[Mapping[str, Tensor]], who: str) -> tuple[int, int, int]:
         if len(preds) != len(self.task_heads):
-            raise DataError(f"CenterHead.{who}: expected {len(self.task_heads)} task outputs, got {len(preds)}")
+            raise ValueError(f"CenterHead.{who}: expected {len(self.task_heads)} task outputs, got {len(preds)}")
         hm = preds[0]["heatmap"]
         y, x = hm.shape[-2:]
         if (y, x) != self.feature_size:
@@ -362,7 +333,7 @@ class CenterHead(nn.Module):
             an object on the map).
         """
         if len(gt_bboxes_3d) != len(gt_labels_3d):
-            raise DataError(f"CenterHead: {len(gt_bboxes_3d)} box tensors but {len(gt_labels_3d)} label tensors")
+            raise ValueError(f"CenterHead: {len(gt_bboxes_3d)} box tensors but {len(gt_labels_3d)} label tensors")
         if device is None:
             device = gt_bboxes_3d[0].device if len(gt_bboxes_3d) else self.code_weights.device
         b_n = len(gt_bboxes_3d)
@@ -443,8 +414,8 @@ class CenterHead(nn.Module):
         """
         b_n, _, _ = self._check_preds(preds, "loss")
         if len(gt_bboxes_3d) != b_n:
-            raise DataError(f"CenterHead.loss: the predictions have batch size {b_n} but there are "
-                            f"{len(gt_bboxes_3d)} ground-truth box tensors")
+            raise ValueError(f"CenterHead.loss: the predictions have batch size {b_n} but there are "
+                             f"{len(gt_bboxes_3d)} ground-truth box tensors")
         device = preds[0]["heatmap"].device
         targets = self.get_targets(gt_bboxes_3d, gt_labels_3d, device)
         losses = {}

@@ -55,10 +55,12 @@ from torch import nn
 from nsmae.errors import ConfigError, DataError, NonFiniteLossError
 from nsmae.models.heads.bev_seg_head import sigmoid_focal_loss
 from nsmae.models.heads.gaussian import draw_gaussians, gaussian_focal_loss, gaussian_radius
+from nsmae.models.heads.utils import merge_cfg
 from nsmae.ops.assignment import linear_sum_assignment
 from nsmae.ops.box_iou import box_iou_3d, box_iou_rotated_bev
+from nsmae.ops.nms import batched_nms_rotated_bev, circle_nms
 from nsmae.registry import MODELS
-from nsmae.structures import CLASSES
+from nsmae.structures import Geometry, require_classes
 from nsmae.typing import Tensor
 
 __all__ = [
@@ -72,32 +74,13 @@ _TRAIN_DEFAULTS = {
     "gaussian_overlap": 0.1, "min_radius": 2, "code_weights": None,
     "assigner": {"cls_cost": 0.15, "reg_cost": 0.25, "iou_cost": 0.25, "iou": "3d", "alpha": 0.25, "gamma": 2.0},
 }
-_TEST_DEFAULTS = {"score_threshold": 0.0, "post_center_range": None, "nms": None}
+_TEST_DEFAULTS = {"score_threshold": 0.0, "post_center_range": "geometry", "nms": None}
 _NMS_KEYS = {"rotated": {"type", "iou_threshold", "max_out"}, "circle": {"type", "dist_threshold", "max_out"}}
 _LOSS_DEFAULTS = {
     "loss_cls": {"loss_weight": 1.0, "alpha": 0.25, "gamma": 2.0},
     "loss_bbox": {"loss_weight": 0.25},
     "loss_heatmap": {"loss_weight": 1.0, "alpha": 2.0, "gamma": 4.0},
 }
-
-
-def _merge(defaults: Mapping, given: Mapping | None, what: str) -> dict:
-    """``defaults`` updated by ``given`` (one nested level), unknown keys rejected."""
-    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in defaults.items()}
-    for key, value in dict(given or {}).items():
-        if key not in defaults:
-            raise ConfigError(f"TransFusionHead: unknown key {what}.{key}; expected one of {sorted(defaults)}")
-        if isinstance(defaults[key], Mapping):
-            if not isinstance(value, Mapping):
-                raise ConfigError(f"TransFusionHead: {what}.{key} must be a dict, got {value!r}")
-            unknown = set(value) - set(defaults[key])
-            if unknown:
-                raise ConfigError(f"TransFusionHead: unknown key(s) {sorted(unknown)} in {what}.{key}; expected "
-                                  f"{sorted(defaults[key])}")
-            out[key].update(value)
-        else:
-            out[key] = value
-    return out
 
 
 def focal_match_cost(cls_logits: Tensor, gt_labels: Tensor, alpha: float = 0.25, gamma: float = 2.0,
@@ -164,7 +147,7 @@ class TransFusionBBoxCoder:
         cols = [x, y, height[:, 0], dim[:, 0].exp(), dim[:, 1].exp(), dim[:, 2].exp(), yaw]
         if self.with_velocity:
             if vel is None:
-                raise DataError("TransFusionBBoxCoder.decode: with_velocity=True needs the vel predictions")
+                raise ValueError("TransFusionBBoxCoder.decode: with_velocity=True needs the vel predictions")
             cols += [vel[:, 0], vel[:, 1]]
         return torch.stack(cols, dim=-1)
 
@@ -263,11 +246,10 @@ class TransFusionHead(nn.Module):
 
     Args:
         in_channels: channels of the input (B, C, Y, X) BEV map (rows along y, columns along x).
-        classes: the detector's class names; labels index this list.
-        point_cloud_range: ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (m) that the BEV map covers.
-        voxel_size: ``[vx, vy, vz]`` (m).
-        out_size_factor: voxels per BEV cell along x and y; the map is ``Y = (y_max - y_min) / (vy *
-            out_size_factor)`` by ``X`` likewise.
+        classes: the detector's class names (handed down from the config's ``class_names``); labels index it.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector), whose BEV
+            range the map covers.
+        out_size_factor: voxels per BEV cell along x and y; the map is ``geometry.bev_shape(out_size_factor)``.
         hidden_channel: channels of the shared conv, queries and decoder.
         num_proposals: object queries per sample.
         num_decoder_layers: decoder layers, each with its own prediction heads and losses.
@@ -285,7 +267,8 @@ class TransFusionHead(nn.Module):
             entry, 0.2 for velocity), ``assigner=dict(cls_cost=0.15, reg_cost=0.25, iou_cost=0.25,
             iou='3d' | 'bev', alpha=0.25, gamma=2.0)``.
         test_cfg: ``score_threshold`` (0.0: keep scores > 0; None: keep all), ``post_center_range``
-            (``[x_min, y_min, z_min, x_max, y_max, z_max]`` filter on the box centre, None: none), ``nms``
+            (``[x_min, y_min, z_min, x_max, y_max, z_max]`` filter on the box centre, None: none; default
+            ``"geometry"``: the BEV range grown by 8 m, z in [-10, 10] m), ``nms``
             (None; ``dict(type='rotated', iou_threshold=..., max_out=None)`` or ``dict(type='circle',
             dist_threshold=..., max_out=None)`` (m): greedy NMS within each class after the filters).
         loss_cls: ``dict(loss_weight=1.0, alpha=0.25, gamma=2.0)`` sigmoid focal loss on query classes.
@@ -297,9 +280,8 @@ class TransFusionHead(nn.Module):
     def __init__(
         self,
         in_channels: int,
-        classes: Sequence[str] = CLASSES,
-        point_cloud_range: Sequence[float] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0),
-        voxel_size: Sequence[float] = (0.075, 0.075, 0.2),
+        classes: Sequence[str] | None = None,
+        geometry: Geometry | Mapping | None = None,
         out_size_factor: int = 8,
         hidden_channel: int = 128,
         num_proposals: int = 200,
@@ -320,26 +302,15 @@ class TransFusionHead(nn.Module):
         bn_momentum: float = 0.1,
     ):
         super().__init__()
-        self.classes = tuple(classes)
+        self.classes = require_classes(classes, "TransFusionHead")
         self.num_classes = len(self.classes)
         if self.num_classes == 0:
             raise ConfigError("TransFusionHead: classes is empty")
-        if len(point_cloud_range) != 6 or len(voxel_size) < 2:
-            raise ConfigError(f"TransFusionHead: point_cloud_range needs 6 values and voxel_size at least 2, got "
-                              f"{list(point_cloud_range)} and {list(voxel_size)}")
-        self.point_cloud_range = [float(v) for v in point_cloud_range]
-        self.voxel_size = [float(v) for v in voxel_size]
+        self.geometry = Geometry.build(geometry, "TransFusionHead")
+        self.point_cloud_range = list(self.geometry.point_cloud_range)
+        self.voxel_size = list(self.geometry.voxel_size)
         self.out_size_factor = int(out_size_factor)
-        sizes = []
-        for axis, name in ((0, "x"), (1, "y")):
-            cell = self.voxel_size[axis] * self.out_size_factor
-            n = (self.point_cloud_range[axis + 3] - self.point_cloud_range[axis]) / cell if cell > 0 else -1.0
-            if n < 1 or abs(n - round(n)) > 1e-4:
-                raise ConfigError(f"TransFusionHead: the {name} extent of point_cloud_range {self.point_cloud_range} "
-                                  f"is not a whole number of {cell} m cells (voxel_size {self.voxel_size} x "
-                                  f"out_size_factor {self.out_size_factor})")
-            sizes.append(int(round(n)))
-        self.grid_x, self.grid_y = sizes
+        self.grid_y, self.grid_x = self.geometry.bev_shape(self.out_size_factor)
         if nms_kernel_size < 1 or nms_kernel_size % 2 == 0:
             raise ConfigError(f"TransFusionHead: nms_kernel_size must be a positive odd number, got {nms_kernel_size}")
         self.nms_kernel_size = int(nms_kernel_size)
@@ -367,10 +338,10 @@ class TransFusionHead(nn.Module):
                                                self.with_velocity)
         self.box_dim = self.bbox_coder.box_dim
 
-        self.train_cfg = _merge(_TRAIN_DEFAULTS, train_cfg, "train_cfg")
-        self.test_cfg = _merge(_TEST_DEFAULTS, test_cfg, "test_cfg")
-        self.loss_cfg = {k: _merge(v, g, k) for (k, v), g in zip(_LOSS_DEFAULTS.items(),
-                                                                  (loss_cls, loss_bbox, loss_heatmap))}
+        self.train_cfg = merge_cfg(_TRAIN_DEFAULTS, train_cfg, "train_cfg", "TransFusionHead")
+        self.test_cfg = merge_cfg(_TEST_DEFAULTS, test_cfg, "test_cfg", "TransFusionHead")
+        self.loss_cfg = {k: merge_cfg(v, g, k, "TransFusionHead")
+                         for (k, v), g in zip(_LOSS_DEFAULTS.items(), (loss_cls, loss_bbox, loss_heatmap))}
         if self.train_cfg["assigner"]["iou"] not in ("3d", "bev"):
             raise ConfigError(f"TransFusionHead: train_cfg.assigner.iou must be '3d' or 'bev', got "
                               f"{self.train_cfg['assigner']['iou']!r}")
@@ -382,6 +353,8 @@ class TransFusionHead(nn.Module):
                               f"(x, y, z, log dx, log dy, log dz, sin, cos{', vx, vy' if self.with_velocity else ''})"
                               f", got {len(cw)}")
         self.register_buffer("code_weights", torch.tensor([float(w) for w in cw]), persistent=False)
+        if self.test_cfg["post_center_range"] == "geometry":
+            self.test_cfg["post_center_range"] = self.geometry.limit_range()
         pcr = self.test_cfg["post_center_range"]
         if pcr is not None and len(pcr) != 6:
             raise ConfigError(f"TransFusionHead: test_cfg.post_center_range needs 6 values, got {list(pcr)}")
@@ -462,7 +435,7 @@ class TransFusionHead(nn.Module):
         """
         if isinstance(feats, (list, tuple)):
             if len(feats) != 1:
-                raise DataError(f"TransFusionHead: expected one BEV map, got a list of {len(feats)}")
+                raise ValueError(f"TransFusionHead: expected one BEV map, got a list of {len(feats)}")
             feats = feats[0]
         if feats.dim() != 4 or feats.shape[1] != self.shared_conv.in_channels or \
                 tuple(feats.shape[2:]) != (self.grid_y, self.grid_x):
@@ -499,8 +472,8 @@ class TransFusionHead(nn.Module):
     def _check_gt(self, gt_bboxes_3d: Sequence[Tensor], gt_labels_3d: Sequence[Tensor], batch: int,
                   device: torch.device, dtype: torch.dtype) -> list[tuple[Tensor, Tensor]]:
         if len(gt_bboxes_3d) != batch or len(gt_labels_3d) != batch:
-            raise DataError(f"TransFusionHead.loss: {batch} samples predicted but {len(gt_bboxes_3d)} gt_bboxes_3d "
-                            f"and {len(gt_labels_3d)} gt_labels_3d given")
+            raise ValueError(f"TransFusionHead.loss: {batch} samples predicted but {len(gt_bboxes_3d)} gt_bboxes_3d "
+                             f"and {len(gt_labels_3d)} gt_labels_3d given")
         out = []
         for i, (boxes, labels) in enumerate(zip(gt_bboxes_3d, gt_labels_3d)):
             boxes = torch.as_tensor(boxes, device=device)
@@ -686,7 +659,6 @@ class TransFusionHead(nn.Module):
 
     def _nms(self, boxes: Tensor, scores: Tensor, labels: Tensor) -> Tensor:
         """Kept indices (descending score) of the per-class NMS of ``test_cfg['nms']``."""
-        from nsmae.ops.nms import batched_nms_rotated_bev, circle_nms  # optional: only when configured
 
         cfg = self.test_cfg["nms"]
         max_out = cfg.get("max_out")

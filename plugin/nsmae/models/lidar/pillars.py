@@ -7,7 +7,7 @@ centre (``with_voxel_center``; x, y and z), optionally its distance to the
 sensor, then applies Linear (no bias) + BatchNorm1d + ReLU and a max (or mean)
 over the pillar's points. ``PointPillarsScatter`` writes the pillar features into
 a BEV map ``(B, C, Y, X)``: rows along y, columns along x, origin at
-(x_min, y_min) (CONVENTIONS: grids).
+(x_min, y_min) (docs/conventions.md, "Grids").
 
 Unlike mmdetection3d, the Linear, BatchNorm and the max see only the valid
 points of each pillar: padding slots neither enter the batch statistics nor
@@ -16,14 +16,15 @@ can win the max.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.backbones.frozen import FreezeMixin
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 __all__ = ["PillarFeatureNet", "PointPillarsScatter"]
 
@@ -40,8 +41,8 @@ class PillarFeatureNet(FreezeMixin, nn.Module):
         with_distance: add each point's distance to the origin in x, y, z.
         with_cluster_center: add x, y, z minus the mean of the pillar's points.
         with_voxel_center: add x, y, z minus the pillar centre.
-        voxel_size: ``[vx, vy, vz]`` in metres (the pillar's vz spans the z range).
-        point_cloud_range: ``[x_min, y_min, z_min, x_max, y_max, z_max]``.
+        geometry: the :class:`~nsmae.structures.Geometry` of the pillar grid (its voxels are the pillars:
+            ``vz`` spans the z range), handed down by the detector.
         norm_eps, norm_momentum: BatchNorm1d settings (mmdet3d's 1e-3, 0.01).
         mode: ``'max'`` or ``'avg'`` pooling over the points of a pillar.
         frozen: freeze all parameters and norm statistics.
@@ -54,8 +55,7 @@ class PillarFeatureNet(FreezeMixin, nn.Module):
         with_distance: bool = False,
         with_cluster_center: bool = True,
         with_voxel_center: bool = True,
-        voxel_size: Sequence[float] = (0.2, 0.2, 8.0),
-        point_cloud_range: Sequence[float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+        geometry: Geometry | Mapping | None = None,
         norm_eps: float = 1e-3,
         norm_momentum: float = 0.01,
         mode: str = "max",
@@ -64,11 +64,8 @@ class PillarFeatureNet(FreezeMixin, nn.Module):
         super().__init__()
         if mode not in ("max", "avg"):
             raise ConfigError(f"PillarFeatureNet: mode must be 'max' or 'avg', got {mode!r}")
-        if len(voxel_size) != 3 or len(point_cloud_range) != 6:
-            raise ConfigError(
-                f"PillarFeatureNet: voxel_size needs 3 numbers and point_cloud_range 6, got {list(voxel_size)} "
-                f"and {list(point_cloud_range)}"
-            )
+        geometry = Geometry.build(geometry, "PillarFeatureNet")
+        voxel_size, point_cloud_range = geometry.voxel_size, geometry.point_cloud_range
         feat_channels = tuple(int(c) for c in feat_channels)
         if not feat_channels or min(feat_channels) < 1 or any(c % 2 for c in feat_channels[:-1]):
             raise ConfigError(
@@ -111,13 +108,13 @@ class PillarFeatureNet(FreezeMixin, nn.Module):
         """
         v, k, f = voxels.shape
         if f < self.in_channels or num_points.shape != (v,) or voxel_coords.shape != (v, 4):
-            raise DataError(
+            raise ValueError(
                 f"PillarFeatureNet: expected voxels (V, K, F >= {self.in_channels}), num_points (V,) and "
                 f"voxel_coords (V, 4), got {tuple(voxels.shape)}, {tuple(num_points.shape)}, "
                 f"{tuple(voxel_coords.shape)}"
             )
         if v and (int(num_points.min()) < 1 or int(num_points.max()) > k):
-            raise DataError(
+            raise ValueError(
                 f"PillarFeatureNet: every pillar needs 1..K={k} points, got num_points in "
                 f"[{int(num_points.min())}, {int(num_points.max())}]"
             )
@@ -156,15 +153,14 @@ class PointPillarsScatter(nn.Module):
 
     Args:
         in_channels: C of the pillar features.
-        output_shape: the BEV grid ``(Y, X)`` (rows along y, columns along x).
+        geometry: the :class:`~nsmae.structures.Geometry` of the pillar grid; the BEV map is its
+            ``bev_shape()`` ``(Y, X)`` (rows along y, columns along x).
     """
 
-    def __init__(self, in_channels: int, output_shape: Sequence[int]):
+    def __init__(self, in_channels: int, geometry: Geometry | Mapping | None = None):
         super().__init__()
-        if len(output_shape) != 2 or min(int(s) for s in output_shape) < 1:
-            raise ConfigError(f"PointPillarsScatter: output_shape must be (Y, X), got {output_shape!r}")
         self.in_channels = int(in_channels)
-        self.output_shape = (int(output_shape[0]), int(output_shape[1]))
+        self.output_shape = Geometry.build(geometry, "PointPillarsScatter").bev_shape()
 
     def forward(self, pillar_features: Tensor, voxel_coords: Tensor, batch_size: int) -> Tensor:
         """Place each pillar's feature at its cell.
@@ -179,7 +175,7 @@ class PointPillarsScatter(nn.Module):
         """
         ny, nx = self.output_shape
         if pillar_features.dim() != 2 or pillar_features.shape[1] != self.in_channels:
-            raise DataError(
+            raise ValueError(
                 f"PointPillarsScatter: pillar_features must be (V, {self.in_channels}), got "
                 f"{tuple(pillar_features.shape)}"
             )
@@ -188,7 +184,7 @@ class PointPillarsScatter(nn.Module):
             b, y, x = coords[:, 0], coords[:, 2], coords[:, 3]
             if int(b.min()) < 0 or int(b.max()) >= batch_size or int(y.min()) < 0 or int(y.max()) >= ny \
                     or int(x.min()) < 0 or int(x.max()) >= nx:
-                raise DataError(
+                raise ValueError(
                     f"PointPillarsScatter: pillar coordinates (b, y, x) must lie in batch_size {batch_size} x "
                     f"output_shape {self.output_shape}; got b in [{int(b.min())}, {int(b.max())}], y in "
                     f"[{int(y.min())}, {int(y.max())}], x in [{int(x.min())}, {int(x.max())}]"

@@ -15,7 +15,7 @@ and BEVFusion's ``SparseEncoder``, on our pure-PyTorch sparse conv
 3. ``conv_out``: a ``(3, 1, 1)`` conv with stride ``(2, 1, 1)`` along z.
 4. Densify ``(B, C, Z', Y', X')`` and fold z into channels: the BEV map
    ``(B, C * Z', Y', X')``, channel ``c * Z' + z``, rows along y and columns along
-   x with the origin at (x_min, y_min) (CONVENTIONS: grids).
+   x with the origin at (x_min, y_min) (docs/conventions.md, "Grids").
 
 Coordinates are ``(b, z, y, x)`` (mmdetection3d's order too; BEVFusion's
 torchsparse port stores ``(b, x, y, z)``, so its ``sparse_shape`` and paddings read
@@ -37,18 +37,20 @@ from collections.abc import Mapping, Sequence
 
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.backbones.frozen import FreezeMixin
-from nsmae.models.norm import build_norm
+from nsmae.models.layers import BN1D_MMDET3D, build_norm
 from nsmae.ops.sparse import SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, conv_output_shape
 from nsmae.ops.sparse.indices import to_triple
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 __all__ = ["SparseConvModule", "SparseBasicBlock", "SparseEncoder"]
 
 _CONV_TYPES = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d, "SparseInverseConv3d": SparseInverseConv3d}
 def _make_norm(norm_cfg: Mapping | None, channels: int, who: str) -> nn.Module:
-    return build_norm(norm_cfg, channels, who, dims=1)
+    norm = build_norm(norm_cfg, channels, who, dims=1)
+    return nn.Identity() if norm is None else norm
 
 
 def _make_act(activation: str, who: str) -> nn.Module:
@@ -67,7 +69,8 @@ class SparseConvModule(nn.Module):
         kernel_size, stride, padding: of the conv (int or ``(z, y, x)``).
         conv_type: ``'SubMConv3d'``, ``'SparseConv3d'`` or ``'SparseInverseConv3d'``.
         indice_key: the conv's index-pair key.
-        norm_cfg: ``dict(type='BN1d', eps=..., momentum=...)``; None for the default.
+        norm_cfg: ``dict(type='BN1d', eps=..., momentum=...)`` (eps 1e-3, momentum 0.01 by default); None: no
+            norm.
         order: a permutation of ``('conv', 'norm', 'act')`` or ``('conv',)``;
             a norm before the conv normalises C_in channels.
         activation: ``'relu'`` or ``'swish'`` / ``'silu'``.
@@ -83,7 +86,7 @@ class SparseConvModule(nn.Module):
         padding: int | Sequence[int] = 0,
         conv_type: str = "SubMConv3d",
         indice_key: str | None = None,
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN1D_MMDET3D,
         order: Sequence[str] = ("conv", "norm", "act"),
         activation: str = "relu",
         bias: bool | None = None,
@@ -139,7 +142,7 @@ class SparseBasicBlock(nn.Module):
         self,
         in_channels: int,
         out_channels: int,
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN1D_MMDET3D,
         indice_key: str | None = None,
         activation: str = "relu",
     ):
@@ -170,10 +173,11 @@ class SparseEncoder(FreezeMixin, nn.Module):
 
     Args:
         in_channels: voxel feature channels (4 from the mean VFE on x, y, z, intensity).
-        sparse_shape: the voxel grid ``(Z, Y, X)``.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector); the grid is
+            its ``sparse_shape``, ``(Z + 1, Y, X)`` voxels.
         order: conv module order, ``('conv', 'norm', 'act')`` (post-activation)
             or a pre-activation permutation (then ``conv_input`` is a bare conv).
-        norm_cfg: ``dict(type='BN1d', eps=1e-3, momentum=0.01)`` by default.
+        norm_cfg: ``dict(type='BN1d', eps=1e-3, momentum=0.01)`` by default; None: no norm.
         base_channels: output channels of ``conv_input``.
         output_channels: output channels of ``conv_out`` (C).
         encoder_channels: channels of each layer of each stage.
@@ -192,9 +196,9 @@ class SparseEncoder(FreezeMixin, nn.Module):
     def __init__(
         self,
         in_channels: int,
-        sparse_shape: Sequence[int],
+        geometry: Geometry | Mapping | None = None,
         order: Sequence[str] = ("conv", "norm", "act"),
-        norm_cfg: Mapping | None = None,
+        norm_cfg: Mapping | None = BN1D_MMDET3D,
         base_channels: int = 16,
         output_channels: int = 128,
         encoder_channels: Sequence[Sequence[int]] = ((16,), (32, 32, 32), (64, 64, 64), (64, 64, 64)),
@@ -216,7 +220,8 @@ class SparseEncoder(FreezeMixin, nn.Module):
                 f"SparseEncoder: encoder_paddings must have one entry per layer of encoder_channels, got "
                 f"encoder_channels {encoder_channels} and encoder_paddings {encoder_paddings}"
             )
-        self.sparse_shape = to_triple(sparse_shape, "SparseEncoder.sparse_shape")
+        self.geometry = Geometry.build(geometry, "SparseEncoder")
+        self.sparse_shape = self.geometry.sparse_shape
         self.in_channels = int(in_channels)
         self.block_type = block_type
         common = dict(norm_cfg=norm_cfg, order=order, activation=activation)
@@ -276,7 +281,7 @@ class SparseEncoder(FreezeMixin, nn.Module):
             rows along y, columns along x, stride 8 in both.
         """
         if voxel_features.dim() != 2 or voxel_features.shape[1] != self.in_channels:
-            raise DataError(
+            raise ValueError(
                 f"SparseEncoder: voxel_features must be (V, {self.in_channels}), got {tuple(voxel_features.shape)}"
             )
         x = SparseTensor(voxel_features, voxel_coords, self.sparse_shape, batch_size)

@@ -48,12 +48,12 @@ class HardSimpleVFE(nn.Module):
                 f"got {tuple(voxels.shape)}"
             )
         if num_points.shape != voxels.shape[:1]:
-            raise DataError(
+            raise ValueError(
                 f"HardSimpleVFE: num_points must be (V,) = ({voxels.shape[0]},), got {tuple(num_points.shape)}"
             )
         k = voxels.shape[1]
         if voxels.shape[0] and (int(num_points.min()) < 1 or int(num_points.max()) > k):
-            raise DataError(
+            raise ValueError(
                 f"HardSimpleVFE: every voxel needs 1..K={k} points, got num_points in "
                 f"[{int(num_points.min())}, {int(num_points.max())}]"
             )

@@ -39,6 +39,7 @@ from torch import nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 from nsmae.typing import Tensor
 
 __all__ = ["VoxelImageFusion"]
@@ -47,14 +48,14 @@ __all__ = ["VoxelImageFusion"]
 def _matrix(batch: Mapping, key: str, shape: tuple[int, ...]) -> Tensor:
     value = batch[key]
     if not isinstance(value, Tensor):
-        raise DataError(f"VoxelImageFusion: batch[{key!r}] must be a tensor of shape {shape}, got "
+        raise TypeError(f"VoxelImageFusion: batch[{key!r}] must be a tensor of shape {shape}, got "
                         f"{type(value).__name__}")
     if tuple(value.shape) != shape:
         if key == "cam_intrinsic" and tuple(value.shape) == shape[:-2] + (3, 3):
             k4 = torch.eye(4, dtype=torch.float64, device=value.device).expand(*shape).clone()
             k4[..., :3, :3] = value.double()
             return k4
-        raise DataError(f"VoxelImageFusion: batch[{key!r}] must have shape {shape}, got {tuple(value.shape)}")
+        raise ValueError(f"VoxelImageFusion: batch[{key!r}] must have shape {shape}, got {tuple(value.shape)}")
     return value.double()
 
 
@@ -63,9 +64,9 @@ class VoxelImageFusion(nn.Module):
     """A voxel feature encoder whose output is fused with image features sampled at the voxel centres.
 
     Args:
-        voxel_encoder: config of the wrapped VFE (``HardSimpleVFE``, ``PillarFeatureNet``, ...).
-        point_cloud_range: ``[x_min, y_min, z_min, x_max, y_max, z_max]`` of the voxel grid.
-        voxel_size: ``[vx, vy, vz]``.
+        voxel_encoder: config of the wrapped VFE (``HardSimpleVFE``, ``PillarFeatureNet``, ...); it gets the
+            same ``geometry``.
+        geometry: the :class:`~nsmae.structures.Geometry` of the voxel grid (handed down by the detector).
         image_size: ``(H, W)`` of the (augmented) input images.
         img_channels: channels of the image feature map (512 for ResNet-50 C3, 256 for an FPN level).
         reduced_channels: channels of the image features after the reduction layer (``concat`` only).
@@ -81,8 +82,6 @@ class VoxelImageFusion(nn.Module):
     def __init__(
         self,
         voxel_encoder: dict,
-        point_cloud_range: Sequence[float],
-        voxel_size: Sequence[float],
         image_size: Sequence[int],
         img_channels: int,
         reduced_channels: int = 16,
@@ -91,16 +90,15 @@ class VoxelImageFusion(nn.Module):
         vfe_channels: int | None = None,
         img_feat_index: int = 0,
         min_depth: float = 1e-3,
+        geometry: Geometry | Mapping | None = None,
     ):
         super().__init__()
-        if len(point_cloud_range) != 6 or len(voxel_size) != 3 or min(float(v) for v in voxel_size) <= 0:
-            raise ConfigError(f"VoxelImageFusion: point_cloud_range needs 6 values and voxel_size 3 positive ones, "
-                              f"got {list(point_cloud_range)!r} and {list(voxel_size)!r}")
+        self.geometry = Geometry.build(geometry, "VoxelImageFusion")
         if len(image_size) != 2 or min(int(s) for s in image_size) < 1:
             raise ConfigError(f"VoxelImageFusion: image_size must be (H, W) of positive ints, got {list(image_size)!r}")
         if fusion not in ("concat", "sum"):
             raise ConfigError(f"VoxelImageFusion: fusion must be 'concat' or 'sum', got {fusion!r}")
-        self.vfe = MODELS.build(voxel_encoder)
+        self.vfe = MODELS.build(voxel_encoder, context={"geometry": self.geometry})
         self._vfe_takes_coords = "voxel_coords" in inspect.signature(self.vfe.forward).parameters
         if vfe_channels is None:
             vfe_channels = getattr(self.vfe, "out_channels", None) or getattr(self.vfe, "num_features", None)
@@ -118,8 +116,8 @@ class VoxelImageFusion(nn.Module):
         else:
             self.reduced_channels = int(reduced_channels)
         self.img_channels = int(img_channels)
-        self.point_cloud_range = [float(v) for v in point_cloud_range]
-        self.voxel_size = [float(v) for v in voxel_size]
+        self.point_cloud_range = list(self.geometry.point_cloud_range)
+        self.voxel_size = list(self.geometry.voxel_size)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.img_feat_index = int(img_feat_index)
         self.min_depth = float(min_depth)
@@ -140,7 +138,7 @@ class VoxelImageFusion(nn.Module):
         ``(B, 4, 4)`` of a batch as float64 (identities for absent augmentations). ``lidar2img`` is read, or
         made as ``cam_intrinsic @ lidar2cam`` (``lidar2cam`` or ``inv(cam2lidar)``)."""
         if not isinstance(batch, Mapping):
-            raise DataError(f"VoxelImageFusion: batch must be the batch dict, got {type(batch).__name__}")
+            raise TypeError(f"VoxelImageFusion: batch must be the batch dict, got {type(batch).__name__}")
         ref = next((batch[k] for k in ("lidar2img", "lidar2cam", "cam2lidar") if k in batch), None)
         if not isinstance(ref, Tensor) or ref.dim() != 4:
             raise DataError("VoxelImageFusion: the batch needs lidar2img (B, N, 4, 4), or cam_intrinsic with "
@@ -170,7 +168,8 @@ class VoxelImageFusion(nn.Module):
             img_feats = img_feats[self.img_feat_index]
         if not isinstance(img_feats, Tensor) or img_feats.dim() not in (4, 5):
             got = tuple(img_feats.shape) if isinstance(img_feats, Tensor) else type(img_feats).__name__
-            raise DataError(f"VoxelImageFusion: img_feats must be (B*N, C, H', W') or (B, N, C, H', W'), got {got}")
+            error = ValueError if isinstance(img_feats, Tensor) else TypeError
+            raise error(f"VoxelImageFusion: img_feats must be (B*N, C, H', W') or (B, N, C, H', W'), got {got}")
         x = img_feats.reshape(-1, *img_feats.shape[-3:])  # (B*N, C, H', W')
         if x.shape[0] != batch_size * cams or x.shape[1] != self.img_channels:
             raise DataError(f"VoxelImageFusion: img_feats of shape {tuple(img_feats.shape)} do not fit B={batch_size} "
@@ -197,10 +196,11 @@ class VoxelImageFusion(nn.Module):
         feats = self._feature_map(img_feats, n_batch, cams)
         if not isinstance(voxel_coords, Tensor) or voxel_coords.dim() != 2 or voxel_coords.shape[1] != 4:
             got = tuple(voxel_coords.shape) if isinstance(voxel_coords, Tensor) else type(voxel_coords).__name__
-            raise DataError(f"VoxelImageFusion: voxel_coords must be (V, 4) (b, z, y, x), got {got}")
+            error = ValueError if isinstance(voxel_coords, Tensor) else TypeError
+            raise error(f"VoxelImageFusion: voxel_coords must be (V, 4) (b, z, y, x), got {got}")
         if voxel_coords.shape[0] and not 0 <= int(voxel_coords[:, 0].min()) <= int(voxel_coords[:, 0].max()) < n_batch:
-            raise DataError(f"VoxelImageFusion: voxel_coords batch indices span [{int(voxel_coords[:, 0].min())}, "
-                            f"{int(voxel_coords[:, 0].max())}] but the camera matrices hold {n_batch} samples")
+            raise ValueError(f"VoxelImageFusion: voxel_coords batch indices span [{int(voxel_coords[:, 0].min())}, "
+                             f"{int(voxel_coords[:, 0].max())}] but the camera matrices hold {n_batch} samples")
         h, w = self.image_size
         centers = self.voxel_centers(voxel_coords)
         xyz1 = torch.cat([centers, centers.new_ones(len(centers), 1)], dim=1)  # (V, 4)
@@ -251,16 +251,16 @@ class VoxelImageFusion(nn.Module):
             ``(V, out_channels)`` fused voxel features.
         """
         if img_feats is None or batch is None:
-            raise DataError("VoxelImageFusion needs img_feats (the camera backbone's feature maps) and the batch "
-                            "(camera matrices); EmbeddingNetwork passes them when the voxel encoder's forward takes "
-                            "img_feats")
+            raise ValueError("VoxelImageFusion needs img_feats (the camera backbone's feature maps) and the batch "
+                             "(camera matrices); EmbeddingNetwork passes them when the voxel encoder's forward takes "
+                             "img_feats")
         if self._vfe_takes_coords:
             vfe = self.vfe(voxels, num_points, voxel_coords)
         else:
             vfe = self.vfe(voxels, num_points)  # (V, C_vfe)
         if vfe.dim() != 2 or vfe.shape[1] != self.vfe_channels:
-            raise DataError(f"VoxelImageFusion: the voxel encoder returned {tuple(vfe.shape)}, expected "
-                            f"(V, {self.vfe_channels})")
+            raise ValueError(f"VoxelImageFusion: the voxel encoder returned {tuple(vfe.shape)}, expected "
+                             f"(V, {self.vfe_channels})")
         sampled, _ = self.sample_image_features(voxel_coords, img_feats, batch)
         img = self.img_reduce(sampled.to(vfe.dtype))  # (V, reduced_channels)
         if self.fusion == "sum":

@@ -1,4 +1,4 @@
-"""Reconstruction losses: mean over valid rays of |A_hat - A|_p^p (SPEC section 3, the paper's eq. 6).
+"""Reconstruction losses: mean over valid rays of |A_hat - A|_p^p (docs/method.md, "Reconstruction losses", eq. 6).
 
 The weight of every term is an explicit, constant constructor argument: there
 is no default, no step-dependent schedule and no flag that can change it later
@@ -15,7 +15,7 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.registry import MODELS
 
 __all__ = ["ReconstructionLoss"]
@@ -62,7 +62,9 @@ class ReconstructionLoss(nn.Module):
                 f"ReconstructionLoss({modality!r}): weight must be a finite number >= 0, got {weight!r}"
             )
         if not isinstance(modality, str) or not modality.isidentifier():
-            raise ConfigError(f"ReconstructionLoss: modality must be a name like 'color' or 'depth_per', got {modality!r}")
+            raise ConfigError(
+                f"ReconstructionLoss: modality must be a name like 'color' or 'depth_per', got {modality!r}"
+            )
         if loss_name is not None and (not isinstance(loss_name, str) or not loss_name.startswith("loss")):
             raise ConfigError(
                 f"ReconstructionLoss({modality!r}): loss_name must start with 'loss' (the runner only optimises "
@@ -70,7 +72,8 @@ class ReconstructionLoss(nn.Module):
             )
         if channel_reduction not in ("sum", "mean"):
             raise ConfigError(
-                f"ReconstructionLoss({modality!r}): channel_reduction must be 'sum' or 'mean', got {channel_reduction!r}"
+                f"ReconstructionLoss({modality!r}): channel_reduction must be 'sum' or 'mean', "
+                f"got {channel_reduction!r}"
             )
         if weight == 0:
             warnings.warn(
@@ -100,7 +103,9 @@ class ReconstructionLoss(nn.Module):
         """
         name = f"ReconstructionLoss({self.modality!r})"
         if pred.shape != target.shape:
-            raise DataError(f"{name}: pred {tuple(pred.shape)} and target {tuple(target.shape)} must have the same shape")
+            raise ValueError(
+                f"{name}: pred {tuple(pred.shape)} and target {tuple(target.shape)} must have the same shape"
+            )
         pred, target = pred.float(), target.float()
         ray_shape = pred.shape
         if self.channel_dim is not None:
@@ -110,7 +115,7 @@ class ReconstructionLoss(nn.Module):
             if valid.shape == pred.shape and self.channel_dim is not None:
                 valid = valid.all(self.channel_dim)
             if valid.shape != ray_shape:
-                raise DataError(
+                raise ValueError(
                     f"{name}: valid {tuple(valid.shape)} must have the ray shape {tuple(ray_shape)} "
                     f"(pred {tuple(pred.shape)} without channel_dim={self.channel_dim})"
                 )
@@ -131,4 +136,5 @@ class ReconstructionLoss(nn.Module):
         return {self.loss_name: value * self.weight, self.err_name: value.detach()}
 
     def extra_repr(self) -> str:
-        return f"modality={self.modality!r}, p={self.p}, weight={self.weight}, channel_reduction={self.channel_reduction!r}"
+        return (f"modality={self.modality!r}, p={self.p}, weight={self.weight}, "
+                f"channel_reduction={self.channel_reduction!r}")

@@ -77,15 +77,14 @@ class ImagePatchMasker(BaseMasker):
         Returns:
             :class:`ImageMaskResult`: masked images (B, N, C, H, W), mask (B, N, H/s, W/s) bool.
         """
-        if not isinstance(img, Tensor) or img.dim() != 5:
-            raise DataError(
-                f"ImagePatchMasker: img must be a (B, N, C, H, W) tensor, got "
-                f"{tuple(img.shape) if isinstance(img, Tensor) else type(img).__name__}"
-            )
+        if not isinstance(img, Tensor):
+            raise TypeError(f"ImagePatchMasker: img must be a (B, N, C, H, W) tensor, got {type(img).__name__}")
+        if img.dim() != 5:
+            raise ValueError(f"ImagePatchMasker: img must be a (B, N, C, H, W) tensor, got {tuple(img.shape)}")
         batch, cams, chans, height, width = img.shape
         s = self.patch_size
         if chans != self.mask_token.shape[0]:
-            raise DataError(f"ImagePatchMasker: img has {chans} channels, the [MASK] token {self.mask_token.shape[0]}")
+            raise ValueError(f"ImagePatchMasker: img has {chans} channels, the [MASK] token {self.mask_token.shape[0]}")
         if height % s or width % s:
             raise DataError(
                 f"ImagePatchMasker: image size {height}x{width} (H x W) is not divisible by patch_size={s}; "

@@ -3,22 +3,23 @@
 Voxel inputs follow the spconv / mmdetection3d layout the voxelisation produces:
 ``voxels`` (V, K, F) points per non-empty voxel (zero-padded), ``num_points``
 (V,) valid points per voxel, ``coords`` (V, 4) integer ``(b, z, y, x)`` voxel
-indices (batch first, CONVENTIONS). The kept voxels are returned in their input
+indices (batch first, docs/conventions.md, "Grids"). The kept voxels are returned in their input
 order (new tensors), with the (V,) mask of the INPUT voxels (True = dropped).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.maskers.base import BaseMasker, check_ratio, exact_count_mask, num_to_mask
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 __all__ = ["VoxelMasker", "RangeAwareVoxelMasker", "DepthPointMasker", "VoxelMaskResult", "DepthMaskResult"]
 
@@ -54,24 +55,24 @@ class DepthMaskResult(NamedTuple):
 
 def _check_voxels(name: str, voxels: Tensor, num_points: Tensor, coords: Tensor) -> None:
     if voxels.dim() != 3:
-        raise DataError(f"{name}: voxels must be (V, K, F), got shape {tuple(voxels.shape)}")
+        raise ValueError(f"{name}: voxels must be (V, K, F), got shape {tuple(voxels.shape)}")
     num = voxels.shape[0]
     if coords.dim() != 2 or coords.shape != (num, 4):
-        raise DataError(f"{name}: coords must be (V, 4) = ({num}, 4) integer (b, z, y, x), got {tuple(coords.shape)}")
+        raise ValueError(f"{name}: coords must be (V, 4) = ({num}, 4) integer (b, z, y, x), got {tuple(coords.shape)}")
     if num_points.shape != (num,):
-        raise DataError(f"{name}: num_points must be (V,) = ({num},), got {tuple(num_points.shape)}")
+        raise ValueError(f"{name}: num_points must be (V,) = ({num},), got {tuple(num_points.shape)}")
     if coords.is_floating_point():
-        raise DataError(f"{name}: coords must be an integer tensor (b, z, y, x), got {coords.dtype}")
+        raise TypeError(f"{name}: coords must be an integer tensor (b, z, y, x), got {coords.dtype}")
 
 
 def _batch_size(name: str, coords: Tensor, batch_size: int | None) -> int:
     found = int(coords[:, 0].max().item()) + 1 if coords.shape[0] else 0
     if coords.shape[0] and int(coords[:, 0].min().item()) < 0:
-        raise DataError(f"{name}: coords[:, 0] (the batch index) has negative values")
+        raise ValueError(f"{name}: coords[:, 0] (the batch index) has negative values")
     if batch_size is None:
         return max(found, 1)
     if found > batch_size:
-        raise DataError(f"{name}: coords[:, 0] has batch index {found - 1} but batch_size={batch_size}")
+        raise ValueError(f"{name}: coords[:, 0] has batch index {found - 1} but batch_size={batch_size}")
     return batch_size
 
 
@@ -123,7 +124,9 @@ class VoxelMasker(BaseMasker):
 
 def _parse_bins(bins) -> tuple[tuple[float, float, float], ...]:
     if not isinstance(bins, Sequence) or isinstance(bins, str) or not bins:
-        raise ConfigError(f"RangeAwareVoxelMasker: bins must be a non-empty list of (min_m, max_m, ratio), got {bins!r}")
+        raise ConfigError(
+            f"RangeAwareVoxelMasker: bins must be a non-empty list of (min_m, max_m, ratio), got {bins!r}"
+        )
     parsed = []
     for i, b in enumerate(bins):
         if not isinstance(b, Sequence) or len(b) != 3:
@@ -154,8 +157,8 @@ class RangeAwareVoxelMasker(VoxelMasker):
     bin are kept.
 
     Args:
-        point_cloud_range: [x_min, y_min, z_min, x_max, y_max, z_max] (m).
-        voxel_size: [vx, vy, vz] (m).
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the pre-trainer): the
+            voxel grid.
         bins: list of ``(min_m, max_m, ratio)``, sorted, not overlapping, ``min_m <=
             range < max_m``; ``max_m`` may be ``None`` / ``inf``. Default: Voxel-MAE's
             0-30 m: 0.9, 30-50 m: 0.7, beyond: 0.5.
@@ -163,21 +166,16 @@ class RangeAwareVoxelMasker(VoxelMasker):
 
     def __init__(
         self,
-        point_cloud_range: Sequence[float],
-        voxel_size: Sequence[float],
+        geometry: Geometry | Mapping | None = None,
         bins: Sequence = ((0.0, 30.0, 0.9), (30.0, 50.0, 0.7), (50.0, None, 0.5)),
     ):
         parsed = _parse_bins(bins)
         super().__init__(ratio=0.0)
         self.ratio = None  # one ratio per bin, in self.bins
         self.bins = parsed
-        if len(point_cloud_range) != 6 or len(voxel_size) != 3 or min(voxel_size) <= 0:
-            raise ConfigError(
-                f"RangeAwareVoxelMasker: point_cloud_range must be [x_min, y_min, z_min, x_max, y_max, z_max] and "
-                f"voxel_size [vx, vy, vz] > 0, got {point_cloud_range!r} and {voxel_size!r}"
-            )
-        self.point_cloud_range = [float(v) for v in point_cloud_range]
-        self.voxel_size = [float(v) for v in voxel_size]
+        geometry = Geometry.build(geometry, "RangeAwareVoxelMasker")
+        self.point_cloud_range = list(geometry.point_cloud_range)
+        self.voxel_size = list(geometry.voxel_size)
 
     def voxel_range(self, coords: Tensor) -> Tensor:
         """(V,) float32 horizontal distance (m) of the voxel centres of (V, 4) ``(b, z, y, x)`` coords."""
@@ -234,11 +232,10 @@ class DepthPointMasker(BaseMasker):
         Returns:
             :class:`DepthMaskResult`: masked copy (B, N, C, H, W), mask (B, N, H, W) bool.
         """
-        if not isinstance(depth, Tensor) or depth.dim() != 5:
-            raise DataError(
-                f"DepthPointMasker: depth must be a (B, N, C, H, W) tensor, got "
-                f"{tuple(depth.shape) if isinstance(depth, Tensor) else type(depth).__name__}"
-            )
+        if not isinstance(depth, Tensor):
+            raise TypeError(f"DepthPointMasker: depth must be a (B, N, C, H, W) tensor, got {type(depth).__name__}")
+        if depth.dim() != 5:
+            raise ValueError(f"DepthPointMasker: depth must be a (B, N, C, H, W) tensor, got {tuple(depth.shape)}")
         batch, cams, _, height, width = depth.shape
         has_point = (depth[:, :, 0] > 0).reshape(batch * cams, height * width)  # (B*N, H*W)
         image_idx, pixel_idx = has_point.nonzero(as_tuple=True)

@@ -1,5 +1,5 @@
 """Image necks: ``FPN`` and BEVFusion's ``GeneralizedLSSFPN`` (tuple of maps in, tuple of maps out)."""
 
-from nsmae.models.necks.fpn import FPN, ConvModule, GeneralizedLSSFPN
+from nsmae.models.necks.fpn import FPN, GeneralizedLSSFPN
 
-__all__ = ["ConvModule", "FPN", "GeneralizedLSSFPN"]
+__all__ = ["FPN", "GeneralizedLSSFPN"]

@@ -16,68 +16,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from nsmae.errors import ConfigError
+from nsmae.models.layers import BN2D_TORCH, RELU, ConvModule
 from nsmae.registry import MODELS
 
-__all__ = ["ConvModule", "FPN", "GeneralizedLSSFPN"]
-
-_NORMS = ("BN", "BN2d", "SyncBN", "GN")
-_ACTS = {"ReLU": nn.ReLU, "GELU": nn.GELU, "SiLU": nn.SiLU, "Swish": nn.SiLU, "LeakyReLU": nn.LeakyReLU}
-
-
-def _build_norm(cfg: Mapping | None, channels: int, where: str) -> nn.Module | None:
-    if cfg is None:
-        return None
-    kind = cfg.get("type") if isinstance(cfg, Mapping) else None
-    if kind not in _NORMS:
-        raise ConfigError(f"{where}: norm_cfg type must be one of {list(_NORMS)} (or norm_cfg=None), got {cfg!r}")
-    if kind == "GN":
-        groups = cfg.get("num_groups")
-        if not isinstance(groups, int) or channels % groups:
-            raise ConfigError(f"{where}: norm_cfg GN needs num_groups dividing {channels}, got {cfg!r}")
-        return nn.GroupNorm(groups, channels)
-    # SyncBN is built as BatchNorm2d; nn.SyncBatchNorm.convert_sync_batchnorm converts it for DDP
-    return nn.BatchNorm2d(channels)
-
-
-def _build_act(cfg: Mapping | None, where: str) -> nn.Module | None:
-    if cfg is None:
-        return None
-    kind = cfg.get("type") if isinstance(cfg, Mapping) else None
-    if kind not in _ACTS:
-        raise ConfigError(f"{where}: act_cfg type must be one of {list(_ACTS)} (or act_cfg=None), got {cfg!r}")
-    return _ACTS[kind]()
-
-
-class ConvModule(nn.Module):
-    """Conv2d -> optional norm (``bn`` / ``gn``) -> optional activation (``activate``), as mmcv's.
-
-    The conv has a bias only when there is no norm layer (a norm's shift makes it redundant).
-    ``norm_cfg`` / ``act_cfg``: None or ``dict(type=...)`` with type in ``BN``, ``BN2d``, ``SyncBN``,
-    ``GN`` (with ``num_groups``) / ``ReLU``, ``GELU``, ``SiLU``, ``LeakyReLU``.
-    """
-
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1,
-                 padding: int = 0, norm_cfg: Mapping | None = None, act_cfg: Mapping | None = None,
-                 where: str = "ConvModule"):
-        super().__init__()
-        norm = _build_norm(norm_cfg, out_channels, where)
-        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride, padding, bias=norm is None)
-        self.norm_name = None
-        if norm is not None:
-            self.norm_name = "gn" if isinstance(norm, nn.GroupNorm) else "bn"
-            self.add_module(self.norm_name, norm)
-        self.activate = _build_act(act_cfg, where)
-        nn.init.kaiming_normal_(self.conv.weight, mode="fan_out", nonlinearity="relu")
-        if self.conv.bias is not None:
-            nn.init.zeros_(self.conv.bias)
-
-    def forward(self, x: Tensor) -> Tensor:
-        x = self.conv(x)
-        if self.norm_name is not None:
-            x = getattr(self, self.norm_name)(x)
-        if self.activate is not None:
-            x = self.activate(x)
-        return x
+__all__ = ["FPN", "GeneralizedLSSFPN"]
 
 
 def _upsample(x: Tensor, like: Tensor, cfg: dict) -> Tensor:
@@ -120,7 +62,8 @@ class FPN(nn.Module):
         start_level, end_level: the input levels used (``end_level=-1``: through the last).
         add_extra_convs: see above.
         relu_before_extra_convs: ReLU before each extra conv but the first.
-        norm_cfg, act_cfg: for every conv (mmdetection's default: none).
+        norm_cfg, act_cfg: for every conv (:class:`~nsmae.models.layers.ConvModule`; mmdetection's default:
+            None, no norm and no activation).
         upsample_cfg: ``F.interpolate`` arguments of the top-down path (default nearest, size-matched).
     """
 
@@ -206,13 +149,14 @@ class GeneralizedLSSFPN(nn.Module):
         num_outs: see above.
         start_level: the first input level used; end_level: one past the last (-1: all).
         no_norm_on_lateral: no norm on the 1x1 convs.
-        norm_cfg, act_cfg: norm / activation of every conv (BN2d, ReLU).
+        norm_cfg, act_cfg: norm / activation of every conv (:class:`~nsmae.models.layers.ConvModule`; default
+            BatchNorm2d and ReLU; None: none).
         upsample_cfg: ``F.interpolate`` arguments (bilinear, align_corners=True, as BEVFusion).
     """
 
     def __init__(self, in_channels: Sequence[int], out_channels: int, num_outs: int, start_level: int = 0,
                  end_level: int = -1, no_norm_on_lateral: bool = False,
-                 norm_cfg: Mapping | None = None, act_cfg: Mapping | None = None,
+                 norm_cfg: Mapping | None = BN2D_TORCH, act_cfg: Mapping | None = RELU,
                  upsample_cfg: Mapping | None = None):
         super().__init__()
         self.in_channels = _check_in_channels("GeneralizedLSSFPN", in_channels)
@@ -225,8 +169,6 @@ class GeneralizedLSSFPN(nn.Module):
         if num_outs < end - start_level - 1:
             raise ConfigError(f"GeneralizedLSSFPN: num_outs={num_outs} is fewer than the "
                               f"{end - start_level - 1} maps it returns")
-        norm_cfg = {"type": "BN2d"} if norm_cfg is None else norm_cfg
-        act_cfg = {"type": "ReLU"} if act_cfg is None else act_cfg
         self.out_channels = out_channels
         self.start_level, self.end_level = start_level, end
         self.upsample_cfg = dict(upsample_cfg or {"mode": "bilinear", "align_corners": True})

@@ -1,6 +1,6 @@
 """NSMAEPretrainer: masked inputs -> the detector's embedding network -> NeRF-style renders -> losses.
 
-SPEC.md sections 2-4. The wrapper takes a DETECTOR config, builds only its
+docs/method.md, "Pipeline" to "Reconstruction losses". The wrapper takes a DETECTOR config, builds only its
 ``embedding`` sub-module (the task heads are dropped), and adds maskers,
 render heads and reconstruction losses. Its state-dict keys under
 ``embedding.`` are exactly the detector's, so :meth:`export_embedding` writes
@@ -27,6 +27,7 @@ from nsmae.models.renderers.ray_samplers import gather_rays
 from nsmae.models.renderers.targets import make_color_target
 from nsmae.models.view_transforms.lss import project_points_to_depth
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 from nsmae.typing import Batch, Tensor
 
 logger = logging.getLogger(__name__)
@@ -55,6 +56,8 @@ class NSMAEPretrainer(nn.Module):
             ``['embedding.pts_middle_encoder']``: their parameters get ``requires_grad = False`` and
             their norm layers stay in eval mode.
         mask_in_eval: apply the maskers in ``predict`` too (Fig. 5: depth error vs mask ratio).
+        geometry: the config's :class:`~nsmae.structures.Geometry` (handed down by the runner, or the
+            detector dict's own ``geometry``); the embedding, maskers and render heads get it.
 
     Batch keys: those of the embedding network, plus ``img_norm_mean`` / ``img_norm_std`` for the
     colour target and ``depth_per_target`` / ``depth_per_valid`` (B, N, H', W'),
@@ -69,23 +72,27 @@ class NSMAEPretrainer(nn.Module):
         losses: Mapping | None = None,
         freeze: Sequence[str] = (),
         mask_in_eval: bool = False,
+        geometry: Geometry | Mapping | None = None,
     ):
         super().__init__()
         if not isinstance(detector, Mapping) or "embedding" not in detector:
             raise ConfigError("NSMAEPretrainer: detector must be a detector config dict with an 'embedding' entry "
                               "(the embedding network to pre-train); its task heads are not built")
         self.detector_type = detector.get("type")
-        self.embedding = MODELS.build(detector["embedding"])
+        geometry = detector.get("geometry", geometry)
+        ctx = {} if geometry is None else {"geometry": Geometry.build(geometry, "NSMAEPretrainer")}
+        self.geometry = ctx.get("geometry")
+        self.embedding = MODELS.build(detector["embedding"], context=ctx)
         maskers = dict(maskers or {})
         unknown = set(maskers) - {"img", "voxel", "depth"}
         if unknown:
             raise ConfigError(f"NSMAEPretrainer.maskers: unknown keys {sorted(unknown)}; accepted: img, voxel, depth")
-        self.maskers = nn.ModuleDict({k: MODELS.build(v) for k, v in maskers.items() if v})
+        self.maskers = nn.ModuleDict({k: MODELS.build(v, context=ctx) for k, v in maskers.items() if v})
         heads = dict(render_heads or {})
         unknown = set(heads) - {"per", "bev"}
         if unknown:
             raise ConfigError(f"NSMAEPretrainer.render_heads: unknown keys {sorted(unknown)}; accepted: per, bev")
-        self.render_heads = nn.ModuleDict({k: MODELS.build(v) for k, v in heads.items() if v})
+        self.render_heads = nn.ModuleDict({k: MODELS.build(v, context=ctx) for k, v in heads.items() if v})
         if "per" in self.render_heads and not self.embedding.has_camera:
             raise ConfigError("NSMAEPretrainer: a 'per' render head needs a camera branch in the embedding")
         losses = dict(losses or {})

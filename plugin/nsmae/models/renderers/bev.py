@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.renderers.base import BaseRenderHead, _positive_int
 from nsmae.models.renderers.ray_samplers import height_bin_samples
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 __all__ = ["BEVRenderHead"]
 
@@ -19,7 +20,7 @@ class BEVRenderHead(BaseRenderHead):
     """Decode a BEV embedding into a column of D' height-bin densities per cell and render straight down.
 
     Input: the fused BEV map (B, C, Y, X): rows along y, columns along x, cell (0, 0)
-    at (x_min, y_min) (CONVENTIONS). Conv layers (``Conv2d``, kernel k, same size)
+    at (x_min, y_min) (docs/conventions.md, "Grids"). Conv layers (``Conv2d``, kernel k, same size)
     produce, per cell,
 
     - ``sigma_layer``: D' channels; channel k is the density of height sample k
@@ -37,8 +38,9 @@ class BEVRenderHead(BaseRenderHead):
         in_channels: C of the BEV embedding.
         hidden_channels: channels of the hidden conv layers.
         num_layers: hidden conv + ReLU layers before the output layers.
-        point_cloud_range: [x_min, y_min, z_min, x_max, y_max, z_max] (m).
-        num_height_bins: D', samples per vertical ray.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the pre-trainer): rays go
+            down from ``z_max`` of its point-cloud range.
+        num_height_bins: D', samples per vertical ray (default: one per voxel layer, ``geometry.height_bins``).
         out_channels: extra modalities rendered along the rays (e.g. 1 for intensity).
         kernel_size: k of every conv (odd).
         sigma_activation, radiance_activation, background: see :class:`BaseRenderHead`.
@@ -50,8 +52,8 @@ class BEVRenderHead(BaseRenderHead):
         in_channels: int,
         hidden_channels: int,
         num_layers: int,
-        point_cloud_range: Sequence[float],
-        num_height_bins: int,
+        geometry: Geometry | Mapping | None = None,
+        num_height_bins: int | None = None,
         out_channels: int = 0,
         kernel_size: int = 3,
         sigma_activation: str = "relu",
@@ -59,6 +61,9 @@ class BEVRenderHead(BaseRenderHead):
         background: None | str | Sequence[float] = None,
         sample_position: str = "start",
     ):
+        geometry = Geometry.build(geometry, type(self).__name__)
+        point_cloud_range = geometry.point_cloud_range
+        num_height_bins = geometry.height_bins if num_height_bins is None else num_height_bins
         samples = height_bin_samples(point_cloud_range, num_height_bins, sample_position)
         super().__init__(samples, sigma_activation, radiance_activation, background)
         name = type(self).__name__
@@ -102,10 +107,13 @@ class BEVRenderHead(BaseRenderHead):
             (B, D', C_out, Y, X) and ``'rendered'`` (B, C_out, Y, X).
         """
         name = type(self).__name__
-        if not isinstance(embedding, Tensor) or embedding.dim() != 4 or embedding.shape[1] != self.in_channels:
-            raise DataError(
-                f"{name}: embedding must be a BEV map (B, C={self.in_channels}, Y, X), got "
-                f"{tuple(embedding.shape) if isinstance(embedding, Tensor) else type(embedding).__name__}"
+        if not isinstance(embedding, Tensor):
+            raise TypeError(
+                f"{name}: embedding must be a BEV map (B, C={self.in_channels}, Y, X), got {type(embedding).__name__}"
+            )
+        if embedding.dim() != 4 or embedding.shape[1] != self.in_channels:
+            raise ValueError(
+                f"{name}: embedding must be a BEV map (B, C={self.in_channels}, Y, X), got {tuple(embedding.shape)}"
             )
         batch, _, rows, cols = embedding.shape
         bins, c_out = self.num_samples, self.out_channels

@@ -122,10 +122,13 @@ class PerspectiveRenderHead(BaseRenderHead):
             ``'sample_depths'`` (D,) metres; H = u H', W = u W'.
         """
         name = type(self).__name__
-        if not isinstance(embedding, Tensor) or embedding.dim() != 6:
-            raise DataError(
-                f"{name}: embedding must be the frustum volume (B, N, C, D, H', W'), got "
-                f"{tuple(embedding.shape) if isinstance(embedding, Tensor) else type(embedding).__name__}"
+        if not isinstance(embedding, Tensor):
+            raise TypeError(
+                f"{name}: embedding must be the frustum volume (B, N, C, D, H', W'), got {type(embedding).__name__}"
+            )
+        if embedding.dim() != 6:
+            raise ValueError(
+                f"{name}: embedding must be the frustum volume (B, N, C, D, H', W'), got {tuple(embedding.shape)}"
             )
         batch, cams, chans, bins, height, width = embedding.shape
         if chans != self.in_channels or bins != self.num_samples:
@@ -139,7 +142,9 @@ class PerspectiveRenderHead(BaseRenderHead):
             ray_index = sample_ray_index((batch, cams), num_pixels, self.ray_subsample, embedding.device, generator)
         if ray_index is not None:
             if ray_index.shape[:2] != (batch, cams) or ray_index.dim() != 3:
-                raise DataError(f"{name}: ray_index must be (B, N, R) = ({batch}, {cams}, R), got {tuple(ray_index.shape)}")
+                raise ValueError(
+                    f"{name}: ray_index must be (B, N, R) = ({batch}, {cams}, R), got {tuple(ray_index.shape)}"
+                )
             flat_index = ray_index.reshape(batch * cams, 1, 1, -1)  # (B*N, 1, 1, R)
 
         pick_early = ray_index is not None and self.kernel_size == 1 and self.upsample == 1

@@ -2,7 +2,7 @@
 
 The render heads do not choose sample positions freely: they are fixed by the
 embedding volume they decode. A PER ray's samples are the LSS depth bins of
-``dbound = [d_min, d_max, step]`` (CONVENTIONS: bin i covers [d_min + i step,
+``dbound = [d_min, d_max, step]`` (docs/conventions.md, "Grids": bin i covers [d_min + i step,
 d_min + (i + 1) step)); a BEV ray's samples are the height bins of
 ``point_cloud_range``, counted from the top. ``position`` says where in its
 interval a sample sits for the rendered depth: ``'start'`` (default; the
@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.models.maskers.base import draw_uniform
 
 __all__ = ["RaySamples", "depth_bin_samples", "height_bin_samples", "sample_ray_index", "gather_rays"]
@@ -64,7 +64,8 @@ def depth_bin_samples(dbound: Sequence[float], position: str = "start") -> RaySa
     if not (step > 0 and d_max > d_min >= 0):
         raise ConfigError(f"dbound must satisfy 0 <= d_min < d_max and step > 0, got {list(dbound)!r}")
     num = torch.arange(d_min, d_max, step).numel()
-    return RaySamples(near=d_min, t=_positions(num, step, position), deltas=torch.full((num,), step, dtype=torch.float64))
+    deltas = torch.full((num,), step, dtype=torch.float64)
+    return RaySamples(near=d_min, t=_positions(num, step, position), deltas=deltas)
 
 
 def height_bin_samples(point_cloud_range: Sequence[float], num_bins: int, position: str = "start") -> RaySamples:
@@ -73,7 +74,9 @@ def height_bin_samples(point_cloud_range: Sequence[float], num_bins: int, positi
     Sample k covers z in ``(z_max - (k + 1) dz, z_max - k dz]`` with ``dz = (z_max - z_min) / num_bins``.
     """
     if not isinstance(point_cloud_range, Sequence) or len(point_cloud_range) != 6:
-        raise ConfigError(f"point_cloud_range must be [x_min, y_min, z_min, x_max, y_max, z_max], got {point_cloud_range!r}")
+        raise ConfigError(
+            f"point_cloud_range must be [x_min, y_min, z_min, x_max, y_max, z_max], got {point_cloud_range!r}"
+        )
     z_min, z_max = float(point_cloud_range[2]), float(point_cloud_range[5])
     if isinstance(num_bins, bool) or not isinstance(num_bins, int) or num_bins < 1 or not z_max > z_min:
         raise ConfigError(
@@ -81,7 +84,8 @@ def height_bin_samples(point_cloud_range: Sequence[float], num_bins: int, positi
             f"z range [{z_min}, {z_max}]"
         )
     dz = (z_max - z_min) / num_bins
-    return RaySamples(near=0.0, t=_positions(num_bins, dz, position), deltas=torch.full((num_bins,), dz, dtype=torch.float64))
+    deltas = torch.full((num_bins,), dz, dtype=torch.float64)
+    return RaySamples(near=0.0, t=_positions(num_bins, dz, position), deltas=deltas)
 
 
 def sample_ray_index(
@@ -103,7 +107,7 @@ def gather_rays(x: Tensor, ray_index: Tensor) -> Tensor:
     Used for targets and validity masks when a head renders a subset of rays.
     """
     if ray_index.dim() != 3 or x.dim() < 4 or x.shape[:2] != ray_index.shape[:2]:
-        raise DataError(
+        raise ValueError(
             f"gather_rays: needs x (B, N, ..., H, W) and ray_index (B, N, R) with the same B, N; got "
             f"{tuple(x.shape)} and {tuple(ray_index.shape)}"
         )

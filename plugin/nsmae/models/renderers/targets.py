@@ -13,8 +13,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nsmae.errors import DataError
-
 __all__ = ["make_color_target"]
 
 
@@ -24,7 +22,7 @@ def _per_image_stat(x, batch: int, name: str, ref: Tensor) -> Tensor:
         return x.view(1, 1, 3, 1, 1)
     if x.shape == (batch, 3):
         return x.view(batch, 1, 3, 1, 1)
-    raise DataError(f"make_color_target: {name} must have shape (3,) or (B, 3) = ({batch}, 3), got {tuple(x.shape)}")
+    raise ValueError(f"make_color_target: {name} must have shape (3,) or (B, 3) = ({batch}, 3), got {tuple(x.shape)}")
 
 
 def make_color_target(
@@ -50,11 +48,10 @@ def make_color_target(
     Returns:
         (B, N, 3, H', W') float32 colours in [0, 1], detached.
     """
-    if not isinstance(img, Tensor) or img.dim() != 5 or img.shape[2] != 3:
-        raise DataError(
-            f"make_color_target: img must be (B, N, 3, H, W), got "
-            f"{tuple(img.shape) if isinstance(img, Tensor) else type(img).__name__}"
-        )
+    if not isinstance(img, Tensor):
+        raise TypeError(f"make_color_target: img must be (B, N, 3, H, W), got {type(img).__name__}")
+    if img.dim() != 5 or img.shape[2] != 3:
+        raise ValueError(f"make_color_target: img must be (B, N, 3, H, W), got {tuple(img.shape)}")
     batch, cams, _, height, width = img.shape
     mean_t = _per_image_stat(mean, batch, "img_norm_mean", img)
     std_t = _per_image_stat(std, batch, "img_norm_std", img)

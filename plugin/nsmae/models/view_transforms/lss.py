@@ -37,7 +37,7 @@ net (``dtransform``) to the feature resolution and concatenated to the image fea
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn as nn
@@ -46,6 +46,7 @@ from torch import Tensor
 from nsmae.errors import ConfigError, DataError
 from nsmae.ops.bev_pool import bev_cell_index, bev_pool, grid_cells
 from nsmae.registry import MODELS
+from nsmae.structures import Geometry
 
 __all__ = ["LSSTransform", "project_points_to_depth"]
 
@@ -54,14 +55,14 @@ __all__ = ["LSSTransform", "project_points_to_depth"]
 def _as_matrix(name: str, value, shape: tuple[int, ...], allow_3x3: bool = False) -> Tensor:
     """``value`` as a float64 tensor of ``shape`` (..., 4, 4); a 3x3 ``K`` becomes ``[[K, 0], [0, 1]]``."""
     if not isinstance(value, Tensor):
-        raise DataError(f"LSSTransform: {name} must be a tensor of shape {shape}, got {type(value).__name__}")
+        raise TypeError(f"LSSTransform: {name} must be a tensor of shape {shape}, got {type(value).__name__}")
     if allow_3x3 and tuple(value.shape) == shape[:-2] + (3, 3):
         k4 = torch.eye(4, dtype=torch.float64, device=value.device).expand(*shape).clone()
         k4[..., :3, :3] = value.double()
         return k4
     if tuple(value.shape) != shape:
         extra = f" or {shape[:-2] + (3, 3)}" if allow_3x3 else ""
-        raise DataError(f"LSSTransform: {name} must have shape {shape}{extra}, got {tuple(value.shape)}")
+        raise ValueError(f"LSSTransform: {name} must have shape {shape}{extra}, got {tuple(value.shape)}")
     return value.double()
 
 
@@ -81,7 +82,8 @@ def _camera_matrices(cam_intrinsic, cam2lidar, img_aug_matrix, lidar_aug_matrix,
 def _infer_batch_cams(cam2lidar) -> tuple[int, int]:
     if not isinstance(cam2lidar, Tensor) or cam2lidar.dim() != 4:
         got = tuple(cam2lidar.shape) if isinstance(cam2lidar, Tensor) else type(cam2lidar).__name__
-        raise DataError(f"LSSTransform: cam2lidar must have shape (B, N, 4, 4), got {got}")
+        error = ValueError if isinstance(cam2lidar, Tensor) else TypeError
+        raise error(f"LSSTransform: cam2lidar must have shape (B, N, 4, 4), got {got}")
     return int(cam2lidar.shape[0]), int(cam2lidar.shape[1])
 
 
@@ -112,7 +114,8 @@ def project_points_to_depth(
     batch, cams = _infer_batch_cams(cam2lidar)
     if not isinstance(points, Sequence) or isinstance(points, Tensor) or len(points) != batch:
         got = len(points) if isinstance(points, Sequence) else type(points).__name__
-        raise DataError(f"project_points_to_depth: points must be a list of {batch} (P, F) tensors, got {got}")
+        error = ValueError if isinstance(points, Sequence) and not isinstance(points, Tensor) else TypeError
+        raise error(f"project_points_to_depth: points must be a list of {batch} (P, F) tensors, got {got}")
     h, w = (int(s) for s in image_size)
     device = cam2lidar.device
     k4, c2l, ida, bda = _camera_matrices(cam_intrinsic, cam2lidar, img_aug_matrix, lidar_aug_matrix,
@@ -123,7 +126,8 @@ def project_points_to_depth(
         pts = points[b]
         if not isinstance(pts, Tensor) or pts.dim() != 2 or pts.shape[1] < 3:
             got = tuple(pts.shape) if isinstance(pts, Tensor) else type(pts).__name__
-            raise DataError(f"project_points_to_depth: points[{b}] must be a (P, F >= 3) tensor, got {got}")
+            error = ValueError if isinstance(pts, Tensor) else TypeError
+            raise error(f"project_points_to_depth: points[{b}] must be a (P, F >= 3) tensor, got {got}")
         xyz1 = torch.cat([pts[:, :3].double(), pts.new_ones(len(pts), 1, dtype=torch.float64)], 1)  # (P, 4)
         cam = torch.einsum("nij,pj->npi", lidar2img[b], xyz1)  # (N, P, 4): (u d, v d, d, 1)
         depth = cam[..., 2]
@@ -160,9 +164,13 @@ class LSSTransform(nn.Module):
         out_channels: ``C``, channels of the frustum and of each BEV height slice (80 in BEVFusion).
         image_size: ``(H, W)`` of the (augmented) input images.
         feature_size: ``(H', W')`` of the feature map (``(H / k, W / k)``; 32x88 for 256x704 at k = 8).
-        xbound, ybound, zbound: ``[min, max, step]`` of the BEV grid in the lidar frame (BEVFusion:
-            ``[-54, 54, 0.3]``, ``[-54, 54, 0.3]``, ``[-10, 10, 20]``); cell ``i`` covers
-            ``[min + i step, min + (i + 1) step)``.
+        geometry: the model's :class:`~nsmae.structures.Geometry` (handed down by the detector); the splat
+            grid covers its BEV range.
+        bev_stride: voxels per cell of ``e_bev``, the same stride as the lidar branch's BEV map (8: SECOND's
+            three stride-2 stages); the splat grid has cells of ``bev_stride / downsample`` voxels
+            (``xbound`` / ``ybound`` from :meth:`~nsmae.structures.Geometry.lss_bounds`; BEVFusion:
+            ``[-54, 54, 0.3]``), cell ``i`` covering ``[min + i step, min + (i + 1) step)``.
+        zbound: ``[min, max, step]`` of the splat grid's height cells (BEVFusion: ``[-10, 10, 20]``, one).
         dbound: ``[d_min, d_max, step]`` depth bins (BEVFusion: ``[1, 60, 0.5]``, 118 bins).
         downsample: stride of BEVFusion's 3-conv BEV downsampling block after the splat (1: none;
             2 turns the 360x360 grid of 0.3 m cells into 180x180).
@@ -184,10 +192,10 @@ class LSSTransform(nn.Module):
         out_channels: int,
         image_size: Sequence[int],
         feature_size: Sequence[int],
-        xbound: Sequence[float],
-        ybound: Sequence[float],
         zbound: Sequence[float],
         dbound: Sequence[float],
+        geometry: Geometry | Mapping | None = None,
+        bev_stride: int = 8,
         downsample: int = 1,
         depth_input: bool = False,
         cache_geometry: bool = True,
@@ -198,6 +206,8 @@ class LSSTransform(nn.Module):
                               f"image_size={list(image_size)!r}, feature_size={list(feature_size)!r}")
         if not isinstance(downsample, int) or downsample < 1:
             raise ConfigError(f"LSSTransform: downsample must be a positive int, got {downsample!r}")
+        geometry = Geometry.build(geometry, "LSSTransform")
+        xbound, ybound = geometry.lss_bounds(bev_stride / downsample)
         self.in_channels = int(in_channels)
         self.C = int(out_channels)
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -212,7 +222,10 @@ class LSSTransform(nn.Module):
         self.cache_geometry = bool(cache_geometry)
         self.downsample_factor = downsample
         self.bev_channels = self.C * self.nz
-        self.bev_size = (-(-self.ny // downsample), -(-self.nx // downsample))
+        self.bev_size = geometry.bev_shape(bev_stride)
+        if self.bev_size != (-(-self.ny // downsample), -(-self.nx // downsample)):  # the stride-d conv's ceil
+            raise ConfigError(f"LSSTransform: a splat grid of {self.ny} x {self.nx} cells downsampled by "
+                              f"{downsample} is not the {self.bev_size} BEV grid at bev_stride {bev_stride}")
 
         depths = self.dbound[0] + self.dbound[2] * torch.arange(self.D, dtype=torch.float64)
         self.register_buffer("depth_values", depths.float(), persistent=False)
@@ -375,14 +388,15 @@ class LSSTransform(nn.Module):
         """
         if isinstance(img_feats, (list, tuple)):
             if not img_feats:
-                raise DataError("LSSTransform: img_feats is an empty sequence")
+                raise ValueError("LSSTransform: img_feats is an empty sequence")
             img_feats = img_feats[0]
         batch, cams = _infer_batch_cams(cam2lidar)
         fh, fw = self.feature_size
         expected = (batch * cams, self.in_channels, fh, fw)
         if not isinstance(img_feats, Tensor) or img_feats.dim() not in (4, 5):
-            raise DataError(f"LSSTransform: img_feats must be (B, N, C, H', W') or (B*N, C, H', W'), "
-                            f"got {type(img_feats).__name__}")
+            error = ValueError if isinstance(img_feats, Tensor) else TypeError
+            raise error(f"LSSTransform: img_feats must be (B, N, C, H', W') or (B*N, C, H', W'), "
+                        f"got {type(img_feats).__name__}")
         x = img_feats.reshape(-1, *img_feats.shape[-3:])  # (B*N, C_in, H', W')
         if tuple(x.shape) != expected:
             raise DataError(f"LSSTransform: img_feats of shape {tuple(img_feats.shape)} do not fit B={batch} "
@@ -393,14 +407,14 @@ class LSSTransform(nn.Module):
         if self.depth_input:
             if sparse_depth is None:
                 if points is None:
-                    raise DataError("LSSTransform(depth_input=True): pass the lidar `points` (list of (P, F)) "
-                                    "or a `sparse_depth` image (B, N, 1, H, W)")
+                    raise ValueError("LSSTransform(depth_input=True): pass the lidar `points` (list of (P, F)) "
+                                     "or a `sparse_depth` image (B, N, 1, H, W)")
                 sparse_depth = project_points_to_depth(points, cam_intrinsic, cam2lidar, img_aug_matrix,
                                                        lidar_aug_matrix, self.image_size)
             want = (batch, cams, 1, *self.image_size)
             if tuple(sparse_depth.shape) != want:
-                raise DataError(f"LSSTransform: sparse_depth must have shape {want}, got "
-                                f"{tuple(sparse_depth.shape)}")
+                raise ValueError(f"LSSTransform: sparse_depth must have shape {want}, got "
+                                 f"{tuple(sparse_depth.shape)}")
             out["sparse_depth"] = sparse_depth
             depth_in = sparse_depth.reshape(batch * cams, 1, *self.image_size)  # (B*N, 1, H, W)
 

@@ -47,7 +47,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 from nsmae.ops.sparse.indices import (
     IndicePairs,
     build_conv_pairs,
@@ -207,9 +207,9 @@ class _SparseConvBase(nn.Module):
             grid, sharing ``x``'s index-pair cache.
         """
         if not isinstance(x, SparseTensor):
-            raise DataError(f"{type(self).__name__} takes a SparseTensor, got {type(x).__name__}")
+            raise TypeError(f"{type(self).__name__} takes a SparseTensor, got {type(x).__name__}")
         if x.features.shape[1] != self.in_channels:
-            raise DataError(
+            raise ValueError(
                 f"{type(self).__name__}: expected {self.in_channels} input channels, got features of shape "
                 f"{tuple(x.features.shape)}"
             )

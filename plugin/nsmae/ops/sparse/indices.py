@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from nsmae.errors import ConfigError, DataError
+from nsmae.errors import ConfigError
 
 __all__ = [
     "IndicePairs",
@@ -161,7 +161,7 @@ class IndicePairs:
     def inverted(self) -> IndicePairs:
         """The pairs of the inverse (transposed) conv: outputs become inputs and vice versa."""
         if self.kind != "conv":
-            raise ConfigError(f"only the pairs of a strided SparseConv3d can be inverted, these are {self.kind!r}")
+            raise ValueError(f"only the pairs of a strided SparseConv3d can be inverted, these are {self.kind!r}")
         return IndicePairs(
             kind="inverse",
             in_indices=self.out_indices,
@@ -196,7 +196,7 @@ def build_submanifold_pairs(
     """
     kernel_size = tuple(kernel_size)
     if any(k % 2 == 0 for k in kernel_size):
-        raise ConfigError(f"SubMConv3d needs odd kernel sizes (a centre), got kernel_size {kernel_size}")
+        raise ValueError(f"SubMConv3d needs odd kernel sizes (a centre), got kernel_size {kernel_size}")
     device = indices.device
     v = indices.shape[0]
     shape = torch.tensor(spatial_shape, device=device)
@@ -205,7 +205,7 @@ def build_submanifold_pairs(
     if v > 1 and bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
         dup = int(sorted_keys[1:][sorted_keys[1:] == sorted_keys[:-1]][0])
         site = keys_to_indices(torch.tensor([dup], device=device), spatial_shape)[0].tolist()
-        raise DataError(
+        raise ValueError(
             f"sparse conv: the active sites must be unique, but site (b, z, y, x) = {tuple(site)} appears more "
             f"than once; merge duplicate voxels before the encoder"
         )

@@ -21,15 +21,13 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from nsmae.errors import DataError
-
 __all__ = ["SparseTensor"]
 
 
 def _shape3(spatial_shape: Sequence[int], who: str) -> tuple[int, int, int]:
     shape = tuple(int(s) for s in spatial_shape)
     if len(shape) != 3 or min(shape) < 1:
-        raise DataError(f"{who}: spatial_shape must be three positive ints (Z, Y, X), got {spatial_shape!r}")
+        raise ValueError(f"{who}: spatial_shape must be three positive ints (Z, Y, X), got {spatial_shape!r}")
     return shape
 
 
@@ -56,30 +54,32 @@ class SparseTensor:
         batch_size: int,
         indice_dict: dict | None = None,
     ):
-        if not isinstance(features, Tensor) or features.dim() != 2:
-            raise DataError(
-                f"SparseTensor: features must be a (V, C) tensor, got "
-                f"{tuple(features.shape) if isinstance(features, Tensor) else type(features).__name__}"
+        if not isinstance(features, Tensor):
+            raise TypeError(f"SparseTensor: features must be a (V, C) tensor, got {type(features).__name__}")
+        if features.dim() != 2:
+            raise ValueError(f"SparseTensor: features must be a (V, C) tensor, got {tuple(features.shape)}")
+        if not isinstance(indices, Tensor):
+            raise TypeError(
+                f"SparseTensor: indices must be a (V, 4) integer tensor (b, z, y, x), got {type(indices).__name__}"
             )
-        if not isinstance(indices, Tensor) or indices.dim() != 2 or indices.shape[1] != 4:
-            raise DataError(
-                f"SparseTensor: indices must be a (V, 4) integer tensor (b, z, y, x), got "
-                f"{tuple(indices.shape) if isinstance(indices, Tensor) else type(indices).__name__}"
+        if indices.dim() != 2 or indices.shape[1] != 4:
+            raise ValueError(
+                f"SparseTensor: indices must be a (V, 4) integer tensor (b, z, y, x), got {tuple(indices.shape)}"
             )
         if indices.dtype.is_floating_point or indices.dtype == torch.bool:
-            raise DataError(f"SparseTensor: indices must be int32 or int64, got {indices.dtype}")
+            raise TypeError(f"SparseTensor: indices must be int32 or int64, got {indices.dtype}")
         if indices.shape[0] != features.shape[0]:
-            raise DataError(
+            raise ValueError(
                 f"SparseTensor: features has {features.shape[0]} rows but indices has {indices.shape[0]}; "
                 f"each active site needs one row of each"
             )
         if indices.device != features.device:
-            raise DataError(f"SparseTensor: features on {features.device} but indices on {indices.device}")
+            raise ValueError(f"SparseTensor: features on {features.device} but indices on {indices.device}")
         self.features = features
         self.indices = indices if indices.dtype == torch.int64 else indices.long()
         self.spatial_shape = _shape3(spatial_shape, "SparseTensor")
         if int(batch_size) < 1:
-            raise DataError(f"SparseTensor: batch_size must be >= 1, got {batch_size!r}")
+            raise ValueError(f"SparseTensor: batch_size must be >= 1, got {batch_size!r}")
         self.batch_size = int(batch_size)
         self.indice_dict = {} if indice_dict is None else indice_dict
 
@@ -89,7 +89,7 @@ class SparseTensor:
         return self.features.shape[0]
 
     def check_bounds(self) -> None:
-        """Raise DataError unless every site lies in the grid and the batch (one pass over the indices)."""
+        """Raise ValueError unless every site lies in the grid and the batch (one pass over the indices)."""
         if self.indices.numel() == 0:
             return
         lo = self.indices.min(0).values
@@ -97,7 +97,7 @@ class SparseTensor:
         limit = (self.batch_size,) + self.spatial_shape
         for axis, name in enumerate("bzyx"):
             if int(lo[axis]) < 0 or int(hi[axis]) >= limit[axis]:
-                raise DataError(
+                raise ValueError(
                     f"SparseTensor: {name} coordinates span [{int(lo[axis])}, {int(hi[axis])}] but must lie in "
                     f"[0, {limit[axis] - 1}] (batch_size {self.batch_size}, spatial_shape (Z, Y, X) "
                     f"{self.spatial_shape})"
@@ -106,7 +106,7 @@ class SparseTensor:
     def replace_feature(self, features: Tensor) -> SparseTensor:
         """The same sites (and shared index-pair cache) with new ``features`` (V, C')."""
         if features.dim() != 2 or features.shape[0] != self.num_active:
-            raise DataError(
+            raise ValueError(
                 f"SparseTensor.replace_feature: new features must be ({self.num_active}, C), "
                 f"got {tuple(features.shape)}"
             )

@@ -1,17 +1,81 @@
-"""The batch collate function of multi-modal samples (``FUNCTIONS``: ``multimodal_collate``)."""
+"""Batches of dataset items: the collate functions (``FUNCTIONS``) that configs name in ``collate_fn``.
+
+A dataset item is a ``dict``; a collate function turns a list of items into the batch dict that
+``model.loss`` / ``model.predict`` receive. :func:`default_collate` is the generic rule (equal-shape
+arrays stacked, everything else a list); :func:`multimodal_collate` is the multi-modal samples' layout
+(the batch keys are documented in :mod:`nsmae.pipelines`). :func:`build_collate` resolves a config's
+``collate_fn`` to the callable the data loader uses.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
 from nsmae.errors import DataError
 from nsmae.registry import FUNCTIONS
-from nsmae.runner.data import default_collate
 
-__all__ = ["multimodal_collate"]
+__all__ = ["build_collate", "default_collate", "multimodal_collate"]
+
+
+def build_collate(cfg: Mapping | str | Callable | None, path: str) -> Callable[[list], dict]:
+    """The collate callable of a ``<split>_dataloader.collate_fn`` config.
+
+    ``cfg``: a FUNCTIONS name, ``dict(type=<name or callable>, **kwargs)`` (the kwargs are bound with
+    ``functools.partial``), a callable, or None for :func:`default_collate`. ``path`` names the config key in
+    the registry's error for an unknown name.
+    """
+    cfg = cfg or {"type": "default_collate"}
+    name = cfg.get("type") if isinstance(cfg, Mapping) else cfg
+    collate = FUNCTIONS.get(name) if isinstance(name, str) else name
+    if collate is None:
+        FUNCTIONS.build(cfg if isinstance(cfg, Mapping) else {"type": cfg}, path=path)  # raises the helpful error
+    if isinstance(cfg, Mapping) and len(cfg) > 1:
+        collate = functools.partial(collate, **{k: v for k, v in cfg.items() if k != "type"})
+    return collate
+
+
+@FUNCTIONS.register_module()
+def default_collate(items: Sequence[Mapping]) -> dict:
+    """Collate dict items into a batch dict, key by key.
+
+    Tensors and NumPy arrays of equal shape are stacked along a new first
+    dimension (arrays become tensors); numbers become a tensor; tensors of
+    different shapes (e.g. point clouds) and every other value stay a list
+    with one entry per sample; nested dicts are collated recursively.
+    """
+    if not items:
+        raise DataError("default_collate got an empty list of items")
+    first = items[0]
+    if not isinstance(first, Mapping):
+        raise DataError(f"a dataset item must be a dict, got {type(first).__name__}")
+    keys = list(first)
+    for i, it in enumerate(items[1:], 1):
+        if list(it) != keys and set(it) != set(keys):
+            raise DataError(
+                f"dataset items of one batch have different keys: item 0 has {sorted(keys)}, item {i} has {sorted(it)}"
+            )
+    return {k: _collate_values([it[k] for it in items]) for k in keys}
+
+
+def _collate_values(values: list):
+    v0 = values[0]
+    if isinstance(v0, Mapping):
+        return default_collate(values)
+    if isinstance(v0, np.ndarray) and v0.dtype != object:
+        values = [torch.from_numpy(np.ascontiguousarray(v)) for v in values]
+        v0 = values[0]
+    if isinstance(v0, torch.Tensor):
+        if all(isinstance(v, torch.Tensor) and v.shape == v0.shape and v.dtype == v0.dtype for v in values):
+            return torch.stack(values)
+        return values
+    if isinstance(v0, bool | int | float) and all(type(v) is type(v0) for v in values):
+        return torch.tensor(values)
+    return list(values)
+
 
 # Variable-size per-sample values: always a list of B tensors.
 _LIST_TENSOR_KEYS = ("points", "gt_bboxes_3d", "gt_labels_3d")
@@ -57,7 +121,7 @@ def multimodal_collate(items: Sequence[Mapping]) -> dict:
       the others get zeros and ``gt_masks_bev_valid`` (B,) bool says which are
       real (when no sample has one, the key is absent);
     - ``sample_idx`` (B,) int64 tensor; ``sample_token`` and every other value:
-      :func:`nsmae.runner.data.default_collate`'s rule (equal-shape arrays stacked,
+      :func:`default_collate`'s rule (equal-shape arrays stacked,
       else a list).
     """
     if not items:

@@ -1,6 +1,6 @@
 """Lidar-frame boxes <-> nuScenes global-frame boxes (ground truth and submission format).
 
-Our boxes (CONVENTIONS.md) are ``(x, y, z, dx, dy, dz, yaw[, vx, vy])`` in a
+Our boxes (docs/conventions.md, "Boxes") are ``(x, y, z, dx, dy, dz, yaw[, vx, vy])`` in a
 sample's lidar frame: geometric centre, ``dx`` along the heading, ``yaw``
 counter-clockwise about +z. nuScenes boxes live in the global frame:
 ``translation`` (the centre), ``size = (w, l, h) = (dy, dx, dz)``,
@@ -18,10 +18,10 @@ The inverse (:func:`global_boxes_to_lidar`) takes ``yaw`` as the heading of
 the box's x axis in the lidar frame, ``atan2(R[1, 0], R[0, 0])`` of
 ``R = Q^T @ rotation``, the devkit's ``quaternion_yaw``.
 
-Detectors call :func:`lidar_boxes_to_nusc` in ``predict`` to make the
-submission boxes that :class:`~nsmae.evaluation.nuscenes.NuScenesMetric`
-scores; :meth:`MultiModalDataset.get_nusc_gt` makes the matching ground truth
-with :func:`nusc_gt_boxes`.
+:class:`~nsmae.evaluation.nuscenes.NuScenesMetric` turns a detector's lidar-frame
+predictions into submission boxes with :func:`lidar_boxes_to_nusc`;
+:meth:`MultiModalDataset.get_nusc_gt` makes the matching ground truth with
+:func:`nusc_gt_boxes`.
 """
 
 from __future__ import annotations
@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from nsmae.errors import DataError
-from nsmae.structures import CLASSES, wrap_angle
+from nsmae.structures.arrays import to_numpy
+from nsmae.structures.boxes import wrap_angle
+from nsmae.structures.classes import CLASSES, DEFAULT_ATTRIBUTE
 
 __all__ = [
-    "DEFAULT_ATTRIBUTE",
     "rotmat_to_quaternion",
     "quaternion_to_rotmat",
     "lidar_boxes_to_global",
@@ -45,20 +46,8 @@ __all__ = [
     "nusc_gt_boxes",
 ]
 
-#: mmdetection3d's default attribute per class (its ``NuScenesDataset.DefaultAttribute``).
-DEFAULT_ATTRIBUTE = {
-    "car": "vehicle.parked", "pedestrian": "pedestrian.moving", "trailer": "vehicle.parked",
-    "truck": "vehicle.parked", "bus": "vehicle.moving", "motorcycle": "cycle.without_rider",
-    "construction_vehicle": "vehicle.parked", "bicycle": "cycle.without_rider", "barrier": "", "traffic_cone": "",
-}
 _VEHICLES = ("car", "construction_vehicle", "bus", "truck", "trailer")
 _CYCLES = ("bicycle", "motorcycle")
-
-
-def _np(x: Any, dtype=np.float64) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=dtype)
 
 
 def rotmat_to_quaternion(r: np.ndarray) -> np.ndarray:
@@ -67,7 +56,7 @@ def rotmat_to_quaternion(r: np.ndarray) -> np.ndarray:
     Shepperd's method, vectorised: each matrix uses the largest of
     ``w, x, y, z`` as its pivot, so the result is accurate for every rotation.
     """
-    r = _np(r).reshape(-1, 3, 3)
+    r = to_numpy(r).reshape(-1, 3, 3)
     tr = np.trace(r, axis1=1, axis2=2)
     diag = np.stack([tr, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)  # (M, 4)
     pivot = np.argmax(diag, axis=1)
@@ -91,7 +80,7 @@ def rotmat_to_quaternion(r: np.ndarray) -> np.ndarray:
 
 def quaternion_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Rotation matrices of quaternions ``(w, x, y, z)`` (normalised first): (M, 4) -> (M, 3, 3)."""
-    q = _np(q).reshape(-1, 4)
+    q = to_numpy(q).reshape(-1, 4)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
     return np.stack([
@@ -102,18 +91,18 @@ def quaternion_to_rotmat(q: np.ndarray) -> np.ndarray:
 
 
 def _lidar2global(lidar2ego: Any, ego2global: Any) -> np.ndarray:
-    l2e, e2g = _np(lidar2ego), _np(ego2global)
+    l2e, e2g = to_numpy(lidar2ego), to_numpy(ego2global)
     if l2e.shape != (4, 4) or e2g.shape != (4, 4):
-        raise DataError(f"nusc_format: lidar2ego and ego2global must be 4x4, got {l2e.shape} and {e2g.shape}")
+        raise DataError(f"nuScenes boxes: lidar2ego and ego2global must be 4x4, got {l2e.shape} and {e2g.shape}")
     return e2g @ l2e
 
 
 def _boxes(boxes: Any) -> np.ndarray:
-    b = _np(boxes)
+    b = to_numpy(boxes)
     if b.size == 0:
         b = b.reshape(0, 9)
     if b.ndim != 2 or b.shape[1] not in (7, 9):
-        raise DataError(f"nusc_format: boxes must be (M, 7) or (M, 9) (x, y, z, dx, dy, dz, yaw[, vx, vy]), "
+        raise DataError(f"nuScenes boxes: boxes must be (M, 7) or (M, 9) (x, y, z, dx, dy, dz, yaw[, vx, vy]), "
                         f"got shape {b.shape}")
     if b.shape[1] == 7:
         b = np.concatenate([b, np.zeros((len(b), 2))], axis=1)
@@ -144,8 +133,8 @@ def global_boxes_to_lidar(translation: Any, size: Any, rotation: Any, velocity: 
 
     ``size`` is (w, l, h); a NaN velocity stays NaN.
     """
-    tr, sz = _np(translation).reshape(-1, 3), _np(size).reshape(-1, 3)
-    rot, vel = _np(rotation).reshape(-1, 4), _np(velocity).reshape(-1, 2)
+    tr, sz = to_numpy(translation).reshape(-1, 3), to_numpy(size).reshape(-1, 3)
+    rot, vel = to_numpy(rotation).reshape(-1, 4), to_numpy(velocity).reshape(-1, 2)
     t = _lidar2global(lidar2ego, ego2global)
     q_rot = t[:3, :3]
     centre = (tr - t[:3, 3]) @ q_rot  # Q^T (p - t), row-wise
@@ -163,7 +152,7 @@ def default_attributes(names: Sequence[str], velocity: Any) -> list[str]:
     ``pedestrian.standing``, buses ``vehicle.stopped``; everything else
     :data:`DEFAULT_ATTRIBUTE`.
     """
-    v = _np(velocity).reshape(-1, 2)
+    v = to_numpy(velocity).reshape(-1, 2)
     moving = np.hypot(v[:, 0], v[:, 1]) > 0.2
     out = []
     for name, mv in zip(names, moving.tolist()):
@@ -207,8 +196,8 @@ def lidar_boxes_to_nusc(boxes: Any, scores: Any, labels: Any, sample_token: str,
         "detection_score", "attribute_name"}``.
     """
     b = _boxes(boxes)
-    sc = _np(scores).reshape(-1)
-    lab = _np(labels, np.int64).reshape(-1)
+    sc = to_numpy(scores).reshape(-1)
+    lab = to_numpy(labels, np.int64).reshape(-1)
     if not len(b) == len(sc) == len(lab):
         raise DataError(f"lidar_boxes_to_nusc: {len(b)} boxes, {len(sc)} scores and {len(lab)} labels differ")
     if len(lab) and (lab.min() < 0 or lab.max() >= len(classes)):
@@ -231,6 +220,6 @@ def nusc_gt_boxes(boxes: Any, names: Sequence[str], attrs: Sequence[str], num_pt
     b = _boxes(boxes)
     g = lidar_boxes_to_global(b, lidar2ego, ego2global)
     out = _as_dicts(g, sample_token, list(names), list(attrs))
-    for d, n in zip(out, _np(num_pts, np.int64).reshape(-1).tolist()):
+    for d, n in zip(out, to_numpy(num_pts, np.int64).reshape(-1).tolist()):
         d["num_pts"] = n
     return out

@@ -1,4 +1,5 @@
-"""Lidar-frame boxes <-> nuScenes global boxes: hand-worked quaternions and the round trip."""
+"""nsmae.structures.nuscenes: lidar-frame boxes <-> nuScenes global boxes, hand-worked quaternions and the
+round trip."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.datasets.nusc_format import (
+from nsmae.errors import DataError
+from nsmae.structures import (
     default_attributes,
     global_boxes_to_lidar,
     lidar_boxes_to_global,
@@ -16,7 +18,6 @@ from nsmae.datasets.nusc_format import (
     quaternion_to_rotmat,
     rotmat_to_quaternion,
 )
-from nsmae.errors import DataError
 
 R2 = math.sqrt(0.5)
 
