@@ -57,8 +57,10 @@ test-slow: setup
 bench: setup
 	@set -e; for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; echo "== $$b"; $(PY) "$$b"; done
 
+# ruff (style, imports, line length) and the package's layering (the import-linter contracts in pyproject.toml).
 lint: setup
-	$(VENV)/bin/ruff check plugin tests train.py test.py data_tools benchmarks examples
+	$(VENV)/bin/ruff check plugin tests train.py test.py data_tools benchmarks examples configs
+	cd plugin && ../$(VENV)/bin/lint-imports --config ../pyproject.toml --no-cache
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache work_dirs
