@@ -60,7 +60,7 @@ bench: setup
 # ruff (style, imports, line length) and the package's layering (the import-linter contracts in pyproject.toml).
 lint: setup
 	$(VENV)/bin/ruff check plugin tests train.py test.py data_tools benchmarks examples configs
-	cd plugin && ../$(VENV)/bin/lint-imports --config ../pyproject.toml --no-cache
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache work_dirs
