@@ -126,6 +126,20 @@ def test_orientation_period(name, expected):
     pred = make_pred({"s": [box("s", 5, 5, name=name, yaw=0.2 + math.pi, score=0.5)]})
     m = evaluate_nuscenes(gt, pred)
     assert m["per_class_tp"][name]["orient_err"] == pytest.approx(expected, abs=1e-9)
+    # beside it, the error with period pi: a reversed box is right there (a front / back flip, not a bad head)
+    assert m["orient_err_pi"][name] == pytest.approx(0.0, abs=1e-9)
+    flat = flatten_nuscenes_metrics(m)
+    assert flat[f"{name}_orient_err_pi"] == pytest.approx(0.0, abs=1e-9) and "mAOE_pi" in flat
+
+
+def test_orientation_error_with_period_pi_by_hand():
+    # yaw off by pi + 0.3: 2 pi period error pi - 0.3, pi period error 0.3; NDS uses the first only
+    gt = make_gt({"s": [box("s", 5, 5, name="car", yaw=0.1)]})
+    pred = make_pred({"s": [box("s", 5, 5, name="car", yaw=0.1 + math.pi + 0.3, score=0.5)]})
+    m = evaluate_nuscenes(gt, pred)
+    assert m["per_class_tp"]["car"]["orient_err"] == pytest.approx(math.pi - 0.3, abs=1e-9)
+    assert m["orient_err_pi"]["car"] == pytest.approx(0.3, abs=1e-9)
+    assert math.isnan(m["orient_err_pi"]["traffic_cone"])  # undefined, as the devkit's orient_err
 
 
 def test_scale_velocity_attribute_errors():

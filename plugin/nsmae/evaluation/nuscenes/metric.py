@@ -63,6 +63,9 @@ from nsmae.structures import CLASSES
 
 __all__ = ["DETECTION_CVPR_2019", "evaluate_nuscenes", "flatten_nuscenes_metrics", "NuScenesMetric"]
 
+#: The orientation error with period pi (a box pointing backwards counts as right): reported beside the
+#: devkit's ``orient_err`` so that a front / back ambiguity is told from a head that never learned the heading.
+_ORIENT_PI = "orient_err_pi"
 #: TP metrics the devkit sets to NaN for a class (undefined for it).
 _UNDEFINED_TP = {"traffic_cone": ("attr_err", "vel_err", "orient_err"), "barrier": ("attr_err", "vel_err")}
 
@@ -209,7 +212,7 @@ def _no_predictions() -> dict[str, np.ndarray]:
     """The devkit's ``DetectionMetricData.no_predictions()``."""
     md = {"recall": np.linspace(0, 1, _N_RECALL), "precision": np.zeros(_N_RECALL),
           "confidence": np.zeros(_N_RECALL)}
-    md.update({m: np.ones(_N_RECALL) for m in TP_METRICS})
+    md.update({m: np.ones(_N_RECALL) for m in TP_METRICS + (_ORIENT_PI,)})
     return md
 
 
@@ -255,6 +258,7 @@ def _accumulate(gt: BoxSet, pred: BoxSet, pairs: tuple[np.ndarray, np.ndarray, n
         "scale_err": 1 - inter / union,
         "orient_err": np.abs(_angle_diff(gt.yaw[g], pred.yaw[p], period)),
         "attr_err": 1 - attr_acc,
+        _ORIENT_PI: np.abs(_angle_diff(gt.yaw[g], pred.yaw[p], np.pi)),  # not in NDS: front / back ignored
     }
     match_conf = pred.score[p]
     md = {"recall": rec_interp, "precision": prec, "confidence": conf}
@@ -298,6 +302,7 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
              "ap": {class: {"0.5": AP, "1.0": AP, "2.0": AP, "4.0": AP}},
              "mean_dist_aps": {class: mean AP over thresholds},
              "per_class_tp": {class: {tp metric: error}},
+             "orient_err_pi": {"mean": mAOE with period pi, class: error},  # not part of NDS
              "num_gt": {class: GT boxes after filtering}, "num_pred": {class: predictions after filtering},
              "config": the config used}
 
@@ -324,6 +329,7 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
 
     ap: dict[str, dict[str, float]] = {}
     per_class_tp: dict[str, dict[str, float]] = {}
+    orient_pi: dict[str, float] = {}
     num_gt, num_pred = {}, {}
     for c, name in enumerate(CLASSES):
         g_rows, p_rows = np.flatnonzero(gt_boxes.cls == c), np.flatnonzero(pred_boxes.cls == c)
@@ -344,6 +350,8 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
             m: math.nan if m in _UNDEFINED_TP.get(name, ()) else _calc_tp(mds[cfg["dist_th_tp"]], cfg["min_recall"], m)
             for m in TP_METRICS
         }
+        orient_pi[name] = (math.nan if "orient_err" in _UNDEFINED_TP.get(name, ())
+                           else _calc_tp(mds[cfg["dist_th_tp"]], cfg["min_recall"], _ORIENT_PI))
 
     mean_dist_aps = {n: float(np.mean(list(ap[n].values()))) for n in CLASSES}
     mean_ap = float(np.mean(list(mean_dist_aps.values())))
@@ -352,6 +360,7 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
         vals = [per_class_tp[n][m] for n in CLASSES if not math.isnan(per_class_tp[n][m])]
         tp_errors[m] = float(np.mean(vals)) if vals else math.nan
     tp_scores = {m: max(0.0, 1.0 - e) for m, e in tp_errors.items()}
+    pi_vals = [v for v in orient_pi.values() if not math.isnan(v)]
     weight = float(cfg["mean_ap_weight"])
     nds = (weight * mean_ap + sum(tp_scores.values())) / (weight + len(tp_scores))
     return {
@@ -362,6 +371,7 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
         "ap": ap,
         "mean_dist_aps": mean_dist_aps,
         "per_class_tp": per_class_tp,
+        "orient_err_pi": {"mean": float(np.mean(pi_vals)) if pi_vals else math.nan, **orient_pi},
         "num_gt": num_gt,
         "num_pred": num_pred,
         "config": cfg,
@@ -382,6 +392,9 @@ def flatten_nuscenes_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
         flat[f"{name}_AP"] = float(metrics["mean_dist_aps"][name])
         flat.update({f"{name}_AP_{th}": float(v) for th, v in aps.items()})
         flat.update({f"{name}_{m}": float(v) for m, v in metrics["per_class_tp"][name].items() if not math.isnan(v)})
+    pi = metrics.get("orient_err_pi") or {}
+    flat.update({("mAOE_pi" if k == "mean" else f"{k}_orient_err_pi"): float(v) for k, v in pi.items()
+                 if not math.isnan(v)})
     return flat
 
 
