@@ -297,6 +297,60 @@ def test_overfit_three_boxes():
         assert torch.linalg.vector_norm(best[:2] - gt[:2]) < 0.5, (lab, best, gt)
 
 
+# ----------------------------------------------------------------- the direction classifier
+DIR_HEADS = dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2), dir=(2, 2))
+
+
+def test_direction_class_and_axis_decode_round_trip_every_heading():
+    head = _head(common_heads=DIR_HEADS)
+    yaw = torch.linspace(-math.pi, math.pi, 721, dtype=torch.float64)[:-1] + 0.001  # off the exact boundaries
+    d = head.direction_class(yaw)
+    # by hand: dir_offset pi/4, so class 0 is the half-turn [-pi/4, 3pi/4)
+    want = ~((yaw >= -math.pi / 4) & (yaw < 3 * math.pi / 4))
+    assert torch.equal(d.bool(), want)
+    rot = torch.stack([torch.sin(2 * yaw), torch.cos(2 * yaw)], -1)
+    logits = torch.nn.functional.one_hot(d, 2).double()
+    got = head.decode_yaw(rot, logits)[..., 0]
+    err = torch.remainder(got - yaw + math.pi, 2 * math.pi) - math.pi
+    assert err.abs().max() < 1e-9
+    # a box and its reverse share the axis code and differ only in the direction class
+    rev = torch.remainder(yaw + 2 * math.pi, 2 * math.pi) - math.pi  # yaw + pi, wrapped
+    assert torch.allclose(torch.sin(2 * rev), rot[:, 0], atol=1e-9)
+    assert torch.equal(head.direction_class(rev), 1 - d)
+
+
+def test_direction_head_targets_loss_and_round_trip():
+    head = _head(common_heads=DIR_HEADS, test_cfg=dict(score_threshold=0.99))
+    boxes, labels = _scene()
+    reverse = boxes.clone()
+    reverse[:, 6] = torch.remainder(reverse[:, 6] + 2 * math.pi, 2 * math.pi) - math.pi  # the same boxes, reversed
+    t, t_rev = head.get_targets([boxes], [labels]), head.get_targets([reverse], [labels])
+    for a, b in zip(t, t_rev):
+        torch.testing.assert_close(a["anno_box"], b["anno_box"], atol=1e-5, rtol=0)  # float32: L1 sees none
+        m = a["mask"]
+        assert torch.equal(a["dir"][m], 1 - b["dir"][m])
+    preds = _ideal_preds(head, t)
+    for p, tg in zip(preds, t):  # a perfect direction classifier: +-10 logits at the target cells
+        b_n, _, ny, nx = p["heatmap"].shape
+        dir_map = torch.zeros(b_n, 2, ny * nx)
+        m = tg["mask"][0]
+        dir_map[0, :, tg["ind"][0][m]] = 20 * torch.nn.functional.one_hot(tg["dir"][0][m], 2).T.float() - 10
+        p["dir"] = dir_map.view(b_n, 2, ny, nx)
+    losses = head.loss(preds, [boxes], [labels])
+    assert {f"loss_dir_task{k}" for k in range(3)} <= set(losses)
+    assert all(losses[f"loss_dir_task{k}"] < 1e-6 for k in range(3))
+    (pred,) = head.predict(preds)
+    got_b, got_l, _ = _match(pred, boxes, labels)
+    _assert_boxes_close(got_b, boxes)
+    # the same prediction maps with the direction logits swapped decode every box reversed
+    for p in preds:
+        p["dir"] = p["dir"].flip(1)
+    (flipped,) = head.predict(preds)
+    got_f, _, _ = _match(flipped, boxes, labels)
+    turn = torch.remainder(got_f[:, 6] - boxes[:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert torch.allclose(turn.abs(), torch.full_like(turn, math.pi), atol=1e-4)
+
+
 # ----------------------------------------------------------------- construction and errors
 def test_structure_init_and_registry():
     head = MODELS.build(dict(type="CenterHead", in_channels=[8], tasks=TASKS, share_conv_channel=8, head_conv=8,

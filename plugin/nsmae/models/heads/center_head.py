@@ -161,6 +161,12 @@ class CenterHead(nn.Module):
             0.2), ``min_radius`` (circle NMS, squared metres, one per task).
         loss_cls: ``dict(type='GaussianFocalLoss', loss_weight=1.0[, alpha=2, gamma=4])``.
         loss_bbox: ``dict(type='L1Loss', loss_weight=0.25)``.
+        loss_dir: ``dict(type='CrossEntropyLoss', loss_weight=0.2)`` of the direction classifier (SECOND's 0.2).
+        dir_offset: with a ``dir`` head (``common_heads.dir=(2, num_conv)``): the heading is split into an
+            axis, regressed by ``rot`` as ``(sin 2 yaw, cos 2 yaw)`` (the same for a box and its reverse, so
+            L1 never averages two opposite headings), and a half-turn, classified by ``dir``: class 1 where
+            ``yaw - dir_offset`` wraps outside ``[-pi/2, pi/2)``. SECOND's ``dir_offset`` (pi/4) puts that
+            boundary off the road axes, where headings are rare. Without ``dir``: ``rot`` is ``(sin, cos)``.
         norm_cfg: norm of the shared and hidden convs (:func:`nsmae.models.layers.build_norm`; mmdet3d's head
             default BatchNorm2d, eps 1e-5, momentum 0.1; None: no norm).
         init_bias: initial heatmap logit (-2.19).
@@ -173,7 +179,8 @@ class CenterHead(nn.Module):
                  geometry: Geometry | Mapping | None = None, out_size_factor: int = 8,
                  train_cfg: Mapping | None = None, test_cfg: Mapping | None = None,
                  loss_cls: Mapping | None = None, loss_bbox: Mapping | None = None,
-                 norm_cfg: Mapping | None = BN2D_TORCH, init_bias: float = -2.19):
+                 norm_cfg: Mapping | None = BN2D_TORCH, init_bias: float = -2.19,
+                 loss_dir: Mapping | None = None, dir_offset: float = math.pi / 4):
         super().__init__()
         if isinstance(in_channels, Sequence):
             if len(in_channels) != 1:
@@ -185,6 +192,8 @@ class CenterHead(nn.Module):
             dict(common_heads)
         self._check_heads(heads)
         self.with_velocity = "vel" in heads
+        self.with_dir = "dir" in heads
+        self.dir_offset = float(dir_offset)
         self.code_size = 10 if self.with_velocity else 8
         self.box_dim = 9 if self.with_velocity else 7
         self._reg_names = [n for n in _REG_HEADS if n in heads]
@@ -215,6 +224,7 @@ class CenterHead(nn.Module):
         self._check_test_cfg()
         self.loss_cls_cfg = _loss_cfg(loss_cls, "GaussianFocalLoss", dict(loss_weight=1.0, alpha=2.0, gamma=4.0))
         self.loss_bbox_cfg = _loss_cfg(loss_bbox, "L1Loss", dict(loss_weight=0.25))
+        self.loss_dir_cfg = _loss_cfg(loss_dir, "CrossEntropyLoss", dict(loss_weight=0.2))
 
         self.shared_conv = ConvModule(in_channels, share_conv_channel, 3, padding=1, norm_cfg=norm_cfg,
                                       act_cfg=RELU_INPLACE, where="CenterHead.shared_conv")
@@ -257,14 +267,15 @@ class CenterHead(nn.Module):
 
     @staticmethod
     def _check_heads(heads: dict) -> None:
-        unknown = set(heads) - set(_REG_HEADS)
+        channels = {**_REG_HEADS, "dir": 2}
+        unknown = set(heads) - set(channels)
         missing = {"reg", "height", "dim", "rot"} - set(heads)
         if unknown or missing:
-            raise ConfigError(f"CenterHead: common_heads needs reg, height, dim, rot (and optionally vel), got "
-                              f"{sorted(heads)}")
+            raise ConfigError(f"CenterHead: common_heads needs reg, height, dim, rot (and optionally vel, dir), "
+                              f"got {sorted(heads)}")
         for name, spec in heads.items():
-            if len(spec) != 2 or int(spec[0]) != _REG_HEADS[name] or int(spec[1]) < 1:
-                raise ConfigError(f"CenterHead: common_heads.{name} must be ({_REG_HEADS[name]}, num_conv >= 1), "
+            if len(spec) != 2 or int(spec[0]) != channels[name] or int(spec[1]) < 1:
+                raise ConfigError(f"CenterHead: common_heads.{name} must be ({channels[name]}, num_conv >= 1), "
                                   f"got {spec!r}")
 
     def _check_test_cfg(self) -> None:
@@ -342,7 +353,8 @@ class CenterHead(nn.Module):
         out = [dict(heatmap=torch.zeros(b_n, c, ny, nx, device=device),
                     anno_box=torch.zeros(b_n, max_objs, self.code_size, device=device),
                     ind=torch.zeros(b_n, max_objs, dtype=torch.long, device=device),
-                    mask=torch.zeros(b_n, max_objs, dtype=torch.bool, device=device)) for c in self.num_classes]
+                    mask=torch.zeros(b_n, max_objs, dtype=torch.bool, device=device),
+                    dir=torch.zeros(b_n, max_objs, dtype=torch.long, device=device)) for c in self.num_classes]
         x_min, y_min = self.point_cloud_range[:2]
         cell_x = self.voxel_size[0] * self.out_size_factor
         cell_y = self.voxel_size[1] * self.out_size_factor
@@ -371,15 +383,31 @@ class CenterHead(nn.Module):
                 on_map = ((dx_cells > 0) & (dy_cells > 0) & (cell[:, 0] >= 0) & (cell[:, 0] < nx)
                           & (cell[:, 1] >= 0) & (cell[:, 1] < ny))
                 draw_gaussians(target["heatmap"][b], cell[on_map], radius[on_map], ch[on_map])
-                code = [centre - cell.to(centre.dtype), box[:, 2:3], box[:, 3:6].clamp(min=1e-12).log(),
-                        torch.sin(box[:, 6:7]), torch.cos(box[:, 6:7])]
+                yaw = box[:, 6:7]
+                rot = [torch.sin(2 * yaw), torch.cos(2 * yaw)] if self.with_dir else [torch.sin(yaw), torch.cos(yaw)]
+                code = [centre - cell.to(centre.dtype), box[:, 2:3], box[:, 3:6].clamp(min=1e-12).log(), *rot]
                 if self.with_velocity:
                     code.append(box[:, 7:9])
                 code = torch.cat(code, dim=1)
                 target["anno_box"][b, :n] = torch.where(on_map[:, None], code, torch.zeros_like(code))
                 target["ind"][b, :n] = torch.where(on_map, cell[:, 1] * nx + cell[:, 0], torch.zeros_like(cell[:, 0]))
                 target["mask"][b, :n] = on_map
+                target["dir"][b, :n] = self.direction_class(box[:, 6])
         return out
+
+    def direction_class(self, yaw: Tensor) -> Tensor:
+        """The half-turn of each heading: 1 where ``yaw - dir_offset`` wraps outside ``[-pi/2, pi/2)``."""
+        delta = wrap_angle(yaw - self.dir_offset)
+        return ((delta < -math.pi / 2) | (delta >= math.pi / 2)).long()
+
+    def decode_yaw(self, rot: Tensor, dir_logits: Tensor | None) -> Tensor:
+        """Yaw in [-pi, pi) from the ``rot`` code ``(..., 2)`` and, with a ``dir`` head, its logits ``(..., 2)``."""
+        if dir_logits is None:
+            return wrap_angle(torch.atan2(rot[..., 0:1], rot[..., 1:2]))
+        axis = torch.atan2(rot[..., 0:1], rot[..., 1:2]) / 2  # the axis, modulo pi
+        axis = self.dir_offset + wrap_angle(2 * (axis - self.dir_offset)) / 2  # in [offset - pi/2, offset + pi/2)
+        flip = dir_logits.argmax(-1, keepdim=True).to(axis.dtype)
+        return wrap_angle(axis + math.pi * flip)
 
     def _check_gt(self, b: int, boxes: Tensor, labels: Tensor) -> tuple[Tensor, Tensor]:
         need = 9 if self.with_velocity else 7
@@ -434,6 +462,11 @@ class CenterHead(nn.Module):
             diff = (gathered - torch.where(known, box_t, gathered.detach())).abs()
             num = target["mask"].float().sum()
             losses[f"loss_bbox_task{t}"] = self.loss_bbox_cfg["loss_weight"] * (diff * weight).sum() / (num + 1e-4)
+            if self.with_dir:
+                logits = _gather_cells(pred["dir"].float(), target["ind"])  # (B, max_objs, 2)
+                ce = F.cross_entropy(logits.flatten(0, 1), target["dir"].flatten(), reduction="none")
+                ce = (ce * target["mask"].flatten().float()).sum() / (num + 1e-4)
+                losses[f"loss_dir_task{t}"] = self.loss_dir_cfg["loss_weight"] * ce
         return losses
 
     # ------------------------------------------------------------------ decoding
@@ -469,9 +502,9 @@ class CenterHead(nn.Module):
             reg = gather("reg")
             xs = (cell % nx).float() + reg[..., 0]
             ys = torch.div(cell, nx, rounding_mode="floor").float() + reg[..., 1]
-            rot = gather("rot")
+            yaw = self.decode_yaw(gather("rot"), gather("dir") if self.with_dir else None)
             cols = [xs[..., None] * cell_x + x_min, ys[..., None] * cell_y + y_min, gather("height"),
-                    gather("dim").exp(), wrap_angle(torch.atan2(rot[..., 0:1], rot[..., 1:2]))]
+                    gather("dim").exp(), yaw]
             if self.with_velocity:
                 cols.append(gather("vel"))
             boxes = torch.cat(cols, dim=2)  # (B, K, box_dim)
