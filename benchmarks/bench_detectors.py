@@ -10,15 +10,17 @@ memory are real, its loss value means nothing (said in the output). A step is ``
 of the ``loss*`` terms, ``backward()``; forward and backward are timed separately, the minimum over the steps
 is reported. Memory: the peak resident set size (``ru_maxrss``).
 
-``tiny``: each tiny detector config (CenterPoint lidar-only, BEVDet camera-only, BEVFusion camera + lidar)
-trained from scratch for ``--iters`` iterations (the config's optimiser, a one-cycle schedule over those
-iterations) on ``--data`` (default ``data/synthetic_det``, made by ``data_tools/create_synthetic.py --out
-data/synthetic_det --scenes 30 --frames-per-scene 10 --sweeps 0 --seed 1``), then evaluated on its val split
-with the configs' metrics: mAP and NDS (nuScenes definition, class ranges capped at the tiny grid's 32 m) and,
-for BEVFusion, the map mIoU. Seconds per iteration are reported with the machine.
+``tiny``: each tiny detector config (CenterPoint lidar-only with voxels and with pillars, BEVDet camera-only,
+BEVFusion camera + lidar) trained from scratch on ``--data`` (default ``data/synthetic_study``, the study's
+dataset: ``data_tools/create_synthetic.py --out data/synthetic_study --scenes 30 --frames-per-scene 10 --sweeps
+0 --seed 1``, 240 train / 60 val frames) with the config's schedule (or ``--iters`` iterations), then evaluated
+on its val split with the configs' metrics: mAP, NDS, car and pedestrian AP, car AOE with the devkit's period
+(2 pi) and with period pi (a front / back flip counts as right), and, for BEVFusion, the map mIoU; the wall time
+of each run and whether it converged (validation mAP moving less than 1 point over the last fifth of training).
+Runs live in ``--work-dir``: a finished one is read back, a killed one resumes.
 
 Run: ``.venv/bin/python benchmarks/bench_detectors.py paper [--steps 2]`` (about 10 GB) and
-``.venv/bin/python benchmarks/bench_detectors.py tiny [--iters 300]``.
+``.venv/bin/python benchmarks/bench_detectors.py tiny [--only pillar] [--cfg-options KEY=VALUE ...]``.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ import argparse
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -39,7 +40,8 @@ from bench_camera_encoder import _peak_rss_gb, _rss_gb  # noqa: E402
 from bench_embedding import load_keyframe  # noqa: E402
 
 TINY = {
-    "CenterPoint (lidar)": "configs/centerpoint/centerpoint-tiny_synthetic.py",
+    "CenterPoint (lidar, voxels)": "configs/centerpoint/centerpoint-tiny_synthetic.py",
+    "CenterPoint (lidar, pillars)": "configs/centerpoint/centerpoint-pillar-tiny_synthetic.py",
     "BEVDet (camera)": "configs/bevdet/bevdet-tiny_synthetic.py",
     "BEVFusion (camera + lidar)": "configs/bevfusion/bevfusion-tiny_synthetic.py",
 }
@@ -89,41 +91,84 @@ def paper(steps: int) -> None:
     print(f"  detection loss terms (real GT): {det}; map head: all-zero target (no map expansion), timing only")
 
 
-def tiny(iters: int, data: str) -> None:
+#: the columns of the tiny table: (header, metric key, scale)
+_COLUMNS = (("mAP", "mAP", 1), ("NDS", "NDS", 1), ("car AP", "car_AP", 1), ("ped AP", "pedestrian_AP", 1),
+            ("car AOE", "car_orient_err", 1), ("car AOE (period pi)", "car_orient_err_pi", 1),
+            ("map mIoU", "mIoU", 1))
+
+
+def converged(history: list[tuple[int, float]], tol: float = 0.01) -> bool | None:
+    """The issue's definition: validation mAP moves less than ``tol`` over the last fifth of training
+    (max - min of the evaluations from 80 % of the last step on, the last one included); None with fewer
+    than two evaluations there."""
+    if not history:
+        return None
+    last = history[-1][0]
+    tail = [v for step, v in history if step >= 0.8 * last]
+    if len(tail) < 2:
+        return None
+    return max(tail) - min(tail) < tol
+
+
+def tiny(iters: int | None, data: str, names: list[str] | None, options: list[str], work_root: str) -> None:
+    """Train each tiny detector from scratch on ``data`` (resumable: a finished run in ``work_root`` is read
+    back, a killed one resumes) and print its metrics, wall time and whether it converged."""
+    import json
+
     from nsmae import register_all_modules
-    from nsmae.config import Config
+    from nsmae.config import Config, parse_cfg_options
     from nsmae.runner import Runner
+    from nsmae.visualization.curves import read_log_json
 
     register_all_modules()
     rows = []
     for name, path in TINY.items():
+        if names and not any(n.lower() in name.lower() for n in names):
+            continue
         cfg = Config.fromfile(str(REPO / path))
         for split in ("train_dataloader", "val_dataloader", "test_dataloader"):
             cfg.merge_from_dict({f"{split}.dataset.data_root": data})
-        cfg.merge_from_dict({"train_cfg": dict(_delete_=True, by_epoch=False, max_iters=iters, val_interval=iters),
-                             "checkpoint": dict(_delete_=True, interval=iters, by_epoch=False, max_keep_ckpts=1),
-                             "custom_hooks": [], "log_config": dict(interval=max(1, iters // 5))})
-        with tempfile.TemporaryDirectory() as tmp:
-            cfg.merge_from_dict({"work_dir": tmp}, allow_new_keys=True)
+        if iters is not None:  # a fixed iteration budget instead of the config's epoch schedule
+            cfg.merge_from_dict({"train_cfg": dict(_delete_=True, by_epoch=False, max_iters=iters,
+                                                   val_interval=max(1, iters // 10)),
+                                 "checkpoint": dict(_delete_=True, interval=max(1, iters // 10), by_epoch=False,
+                                                    max_keep_ckpts=1)})
+        if options:
+            cfg.merge_from_dict(parse_cfg_options(options), allow_new_keys=True)
+        work = Path(work_root) / Path(path).stem
+        done = work / "bench_result.json"
+        cfg.merge_from_dict({"work_dir": str(work)}, allow_new_keys=True)
+        if done.is_file():
+            res = json.loads(done.read_text())
+        else:
             t0 = time.perf_counter()
-            metrics = Runner(cfg).train()
-            dt = time.perf_counter() - t0
-        miou = metrics.get("mIoU")
-        rows.append((name, metrics.get("mAP", float("nan")), metrics.get("NDS", float("nan")),
-                     metrics.get("car_AP", float("nan")), miou, dt / iters))
-    print(f"\ntiny detectors from scratch, {iters} iterations on {data}; machine: {_machine()}")
-    print("| detector | mAP | NDS | car AP | map mIoU | s / iter (incl. eval) |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for name, m, n, car, miou, spi in rows:
-        print(f"| {name} | {m:.3f} | {n:.3f} | {car:.3f} | {'-' if miou is None else f'{miou:.3f}'} | {spi:.2f} |")
+            metrics = Runner(cfg).train(resume="auto" if (work / "latest.pth").is_file() else None)
+            res = {"metrics": metrics, "wall_s": time.perf_counter() - t0}
+            done.write_text(json.dumps(res, indent=1))
+        val = read_log_json(work).get("val", {})
+        hist = val.get("mAP") or val.get("val/mAP") or []
+        rows.append((name, res["metrics"], res["wall_s"], converged(hist), hist[-1][0] if hist else 0))
+    print(f"\ntiny detectors from scratch on {data} ({'config schedule' if iters is None else f'{iters} iterations'}"
+          f"{', ' + ' '.join(options) if options else ''}); machine: {_machine()}")
+    print("| detector | " + " | ".join(c[0] for c in _COLUMNS) + " | iterations | wall (min) | converged |")
+    print("| --- " * (len(_COLUMNS) + 4) + "|")
+    for name, m, wall, conv, steps in rows:
+        cells = [f"{m[k] * sc:.3f}" if isinstance(m.get(k), int | float) else "-" for _, k, sc in _COLUMNS]
+        print(f"| {name} | " + " | ".join(cells) + f" | {steps} | {wall / 60:.1f} | "
+              f"{'-' if conv is None else ('yes' if conv else 'no')} |")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("what", choices=["paper", "tiny", "all"], nargs="?", default="all")
     p.add_argument("--steps", type=int, default=2, help="timed paper-size steps (after one warm-up)")
-    p.add_argument("--iters", type=int, default=300, help="training iterations per tiny detector")
-    p.add_argument("--data", default="data/synthetic_det", help="synthetic dataset root for the tiny detectors")
+    p.add_argument("--iters", type=int, default=None,
+                   help="training iterations per tiny detector (default: the config's epoch schedule)")
+    p.add_argument("--data", default="data/synthetic_study", help="synthetic dataset root for the tiny detectors")
+    p.add_argument("--only", nargs="+", default=None, help="detectors whose name contains one of these words")
+    p.add_argument("--cfg-options", nargs="+", default=[], metavar="KEY=VALUE", help="overrides for every run")
+    p.add_argument("--work-dir", default="work_dirs/bench_detectors",
+                   help="runs live here: a finished one is read back, a killed one resumes")
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args()
     if args.threads:
@@ -133,8 +178,9 @@ def main() -> None:
     if args.what in ("tiny", "all"):
         if not (Path(args.data) / "infos_train.json").is_file():
             sys.exit(f"bench_detectors: {args.data}/infos_train.json not found; generate it with "
-                     f"data_tools/create_synthetic.py --out {args.data} --scenes 30 --frames-per-scene 10 --sweeps 0")
-        tiny(args.iters, args.data)
+                     f"data_tools/create_synthetic.py --out {args.data} --scenes 30 --frames-per-scene 10 --sweeps 0 "
+                     f"--seed 1 (the study's dataset)")
+        tiny(args.iters, args.data, args.only, args.cfg_options, args.work_dir)
 
 
 if __name__ == "__main__":
