@@ -91,10 +91,9 @@ def paper(steps: int) -> None:
     print(f"  detection loss terms (real GT): {det}; map head: all-zero target (no map expansion), timing only")
 
 
-#: the columns of the tiny table: (header, metric key, scale)
-_COLUMNS = (("mAP", "mAP", 1), ("NDS", "NDS", 1), ("car AP", "car_AP", 1), ("ped AP", "pedestrian_AP", 1),
-            ("car AOE", "car_orient_err", 1), ("car AOE (period pi)", "car_orient_err_pi", 1),
-            ("map mIoU", "mIoU", 1))
+#: the columns of the tiny table: (header, metric key)
+_COLUMNS = (("mAP", "mAP"), ("NDS", "NDS"), ("car AP", "car_AP"), ("ped AP", "pedestrian_AP"),
+            ("car AOE", "car_orient_err"), ("car AOE (period pi)", "car_orient_err_pi"), ("map mIoU", "mIoU"))
 
 
 def converged(history: list[tuple[int, float]], tol: float = 0.01) -> bool | None:
@@ -153,7 +152,7 @@ def tiny(iters: int | None, data: str, names: list[str] | None, options: list[st
     print("| detector | " + " | ".join(c[0] for c in _COLUMNS) + " | iterations | wall (min) | converged |")
     print("| --- " * (len(_COLUMNS) + 4) + "|")
     for name, m, wall, conv, steps in rows:
-        cells = [f"{m[k] * sc:.3f}" if isinstance(m.get(k), int | float) else "-" for _, k, sc in _COLUMNS]
+        cells = [f"{m[k]:.3f}" if isinstance(m.get(k), int | float) else "-" for _, k in _COLUMNS]
         print(f"| {name} | " + " | ".join(cells) + f" | {steps} | {wall / 60:.1f} | "
               f"{'-' if conv is None else ('yes' if conv else 'no')} |")
 

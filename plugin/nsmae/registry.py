@@ -215,10 +215,7 @@ class Registry:
         params = sig.parameters
         if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
             return
-        accepted = [
-            n for n, p in params.items()
-            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-        ]
+        accepted = _keyword_names(params)
         bad = [k for k in args if k not in accepted]
         if bad:
             hints = []
@@ -243,13 +240,17 @@ class Registry:
             )
 
 
+def _keyword_names(params: Mapping[str, inspect.Parameter]) -> list[str]:
+    """The parameters a config dict can set by name, in signature order."""
+    return [n for n, p in params.items()
+            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)]
+
+
 def _parameter_names(obj_cls: Callable) -> set[str]:
     try:
-        params = inspect.signature(obj_cls).parameters
-    except (TypeError, ValueError):
+        return set(_keyword_names(inspect.signature(obj_cls).parameters))
+    except (TypeError, ValueError):  # builtins without a signature take no context
         return set()
-    return {n for n, p in params.items()
-            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)}
 
 
 def build_from_cfg(cfg: Mapping | None, registry: Registry, default_args: Mapping | None = None):

@@ -51,6 +51,7 @@ from nsmae.structures import (
     CLASSES,
     Geometry,
     camera_block,
+    geometry_context,
     kitti_anno_from_info,
     kitti_camera_geometry,
     nusc_gt_boxes,
@@ -153,9 +154,8 @@ class MultiModalDataset(Dataset):
                             f"training needs labels. Set test_mode=True for unlabelled data.")
         self.with_labels = not unlabelled
         self.with_nusc_gt = self.test_mode if with_nusc_gt is None else bool(with_nusc_gt)
-        self.geometry = None if geometry is None else Geometry.build(geometry, "MultiModalDataset")
-        ctx = {"classes": self.classes} if self.geometry is None else {"geometry": self.geometry,
-                                                                        "classes": self.classes}
+        ctx = {**geometry_context(geometry, "MultiModalDataset"), "classes": self.classes}
+        self.geometry = ctx.get("geometry")
         self.pipeline = Compose(pipeline or [], context=ctx)
 
     def __len__(self) -> int:

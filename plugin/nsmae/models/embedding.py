@@ -15,7 +15,7 @@ from torch import nn
 
 from nsmae.errors import ConfigError, DataError
 from nsmae.registry import MODELS
-from nsmae.structures import Geometry
+from nsmae.structures import Geometry, geometry_context
 from nsmae.typing import Batch, Tensor
 
 
@@ -74,7 +74,7 @@ class EmbeddingNetwork(nn.Module):
         geometry: Geometry | Mapping | None = None,
     ):
         super().__init__()
-        ctx = {} if geometry is None else {"geometry": Geometry.build(geometry, "EmbeddingNetwork")}
+        ctx = geometry_context(geometry, "EmbeddingNetwork")
         self.geometry = ctx.get("geometry")
         if img_backbone is None and pts_middle_encoder is None:
             raise ConfigError("EmbeddingNetwork needs a camera branch (img_backbone + view_transform), a lidar "

@@ -39,7 +39,7 @@ from nsmae.structures.classes import (
     check_same_classes,
     require_classes,
 )
-from nsmae.structures.geometry import FROM_CONTEXT, Geometry, grid_cells
+from nsmae.structures.geometry import FROM_CONTEXT, Geometry, geometry_context, grid_cells
 from nsmae.structures.kitti import (
     check_kitti_anno,
     empty_kitti_anno,
@@ -68,7 +68,7 @@ __all__ = [
     "CLASSES", "MAP_LAYERS", "ATTRIBUTES", "DEFAULT_ATTRIBUTE", "KITTI_CLASSES", "NUSCENES_CAMERAS",
     "check_same_classes", "require_classes", "box_corners", "wrap_angle", "transform_points", "transform_boxes",
     "points_in_boxes",
-    "to_numpy", "Geometry", "grid_cells", "FROM_CONTEXT",
+    "to_numpy", "Geometry", "grid_cells", "geometry_context", "FROM_CONTEXT",
     # nuScenes boxes (structures/nuscenes.py)
     "rotmat_to_quaternion", "quaternion_to_rotmat", "lidar_boxes_to_global", "global_boxes_to_lidar",
     "default_attributes", "lidar_boxes_to_nusc", "nusc_gt_boxes",

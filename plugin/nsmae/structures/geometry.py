@@ -24,7 +24,7 @@ from typing import Any
 
 from nsmae.errors import ConfigError
 
-__all__ = ["Geometry", "grid_cells", "FROM_CONTEXT"]
+__all__ = ["Geometry", "grid_cells", "geometry_context", "FROM_CONTEXT"]
 
 #: The default of a ``geometry`` parameter that must be handed down (by the dataset or the detector) or set
 #: explicitly to None where the step can work without one: "nobody gave a geometry" is then an error, never a
@@ -210,3 +210,9 @@ class Geometry:
                 f"of {stride} voxels ({self.voxel_size[0] * stride:g} m, {self.voxel_size[1] * stride:g} m)"
             )
         return stride
+
+
+def geometry_context(geometry: Geometry | Mapping | None, who: str) -> dict[str, Geometry]:
+    """The build context a parent hands its parts: ``{"geometry": Geometry}``, or ``{}`` when it has none (a part
+    that needs one then says so itself)."""
+    return {} if geometry is None else {"geometry": Geometry.build(geometry, who)}

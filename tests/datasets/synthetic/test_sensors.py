@@ -14,7 +14,6 @@ from nsmae.datasets.synthetic import (
     Solids,
     World,
     make_rig,
-    points_in_boxes,
     render_camera,
     scan_lidar,
 )
@@ -204,17 +203,6 @@ def test_shadows_darken_the_ground_beside_a_box():
     assert lum[shadow].mean() < 0.8 * lum0[shadow].mean()
     np.testing.assert_allclose(lum[sunny], lum0[sunny], atol=1.0)
     assert np.array_equal(shaded["hit"], lit["hit"])
-
-
-def test_points_in_boxes_against_a_direct_count():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-6, 6, (4000, 3))
-    boxes = np.array([[0.5, -1.0, 0.2, 3.0, 1.5, 2.0, 0.4], [-3.0, 2.0, -1.0, 1.0, 4.0, 1.0, -1.2]])
-    counts = points_in_boxes(pts, boxes, margin=0.05)
-    for k, b in enumerate(boxes):
-        local = _box_frame(pts, b[:3], b[6])
-        inside = np.all(np.abs(local) <= b[3:6] / 2 + 0.05, axis=1)
-        assert counts[k] == inside.sum()
 
 
 def test_rig_matches_nuscenes_layout_and_rejects_bad_counts():

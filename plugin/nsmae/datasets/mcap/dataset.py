@@ -63,7 +63,7 @@ from nsmae.datasets.mcap.tf_tree import TfTree
 from nsmae.errors import ConfigError, DataError
 from nsmae.pipelines import Compose
 from nsmae.registry import DATASETS
-from nsmae.structures import CLASSES, MAP_LAYERS, Geometry, camera_block, pose_block
+from nsmae.structures import CLASSES, MAP_LAYERS, Geometry, camera_block, geometry_context, pose_block
 
 __all__ = ["McapDataset", "LidarConfig", "CameraConfig", "DEFAULT_FIELDS"]
 
@@ -360,8 +360,9 @@ class McapDataset(Dataset):
             "point_features": self.point_features, "intensity_range": list(self.lidar.intensity_range),
             "cameras": list(self.cam_names), "split": "mcap",
         }
-        self.geometry = None if geometry is None else Geometry.build(geometry, "McapDataset")
-        self.pipeline = Compose(pipeline or [], context={} if self.geometry is None else {"geometry": self.geometry})
+        ctx = geometry_context(geometry, "McapDataset")
+        self.geometry = ctx.get("geometry")
+        self.pipeline = Compose(pipeline or [], context=ctx)
 
     # ------------------------------------------------------------------------------------------ selection
     @property

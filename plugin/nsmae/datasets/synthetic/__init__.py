@@ -26,7 +26,6 @@ from nsmae.datasets.synthetic.sensors import (
     CameraSpec,
     LidarSpec,
     make_rig,
-    points_in_boxes,
     render_camera,
     scan_lidar,
 )
@@ -50,7 +49,7 @@ from nsmae.datasets.synthetic.writer import (
 __all__ = [
     "Solids", "Actors", "ActorConfig", "ATTRIBUTE_NAMES", "MEAN_SIZES", "generate_actors",
     "Camera", "CameraSpec", "NUSCENES_RIG", "LidarSpec", "make_rig", "render_camera", "scan_lidar",
-    "points_in_boxes", "HIT_SKY", "HIT_GROUND",
+    "HIT_SKY", "HIT_GROUND",
     "Road", "CarPark", "Lighting", "World", "WorldConfig", "EgoRoute", "generate_world",
     "Scene", "SyntheticConfig", "build_scene", "render_frame", "generate_dataset",
 ]

@@ -33,7 +33,7 @@ from nsmae.structures import NUSCENES_CAMERAS
 
 __all__ = [
     "CameraSpec", "Camera", "NUSCENES_RIG", "make_rig", "LidarSpec", "cast_rays", "render_camera", "scan_lidar",
-    "points_in_boxes", "HIT_SKY", "HIT_GROUND",
+    "HIT_SKY", "HIT_GROUND",
 ]
 
 #: Hit-buffer codes (box hits are the box index, >= 0).
@@ -557,41 +557,3 @@ def scan_lidar(world: World, solids: Solids, lidar2global: np.ndarray, spec: Lid
     ring = (idx // A).astype(np.float32)
     points = np.concatenate([xyz, intensity[:, None], ring[:, None]], 1).astype(np.float32)
     return {"points": points, "hit": np.where(bb >= 0, bb, HIT_GROUND), "range": tt}
-
-
-def points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(M,) number of points inside each box.
-
-    Args:
-        points: (N, >=3) points.
-        boxes: (M, >=7) boxes ``(x, y, z, dx, dy, dz, yaw)`` in the points' frame.
-        margin: grow every box by this many metres on each side (a surface return whose noise-free
-            position lies exactly on the box face counts as inside).
-
-    Only the points whose x lies within each box's bounding circle are tested: the points are sorted
-    by x once and each box takes its slice, so the work is about the points near the boxes.
-    """
-    pts = np.asarray(points, np.float64)[:, :3]
-    boxes = np.asarray(boxes, np.float64)
-    boxes = boxes.reshape(-1, 7) if boxes.ndim == 1 else boxes
-    M = len(boxes)
-    counts = np.zeros(M, np.int64)
-    if M == 0 or len(pts) == 0:
-        return counts
-    half = boxes[:, 3:6] / 2 + margin
-    radius = np.linalg.norm(half[:, :2], axis=1)
-    order = np.argsort(pts[:, 0], kind="stable")
-    xs = pts[order, 0]
-    lo = np.searchsorted(xs, boxes[:, 0] - radius, side="left")
-    hi = np.searchsorted(xs, boxes[:, 0] + radius, side="right")
-    n = np.maximum(hi - lo, 0)
-    if n.sum() == 0:
-        return counts
-    box = np.repeat(np.arange(M), n)
-    first = np.cumsum(n) - n
-    idx = order[lo[box] + np.arange(int(n.sum())) - np.repeat(first, n)]  # candidate (point, box) pairs
-    c, s = np.cos(boxes[box, 6]), np.sin(boxes[box, 6])
-    dx, dy = pts[idx, 0] - boxes[box, 0], pts[idx, 1] - boxes[box, 1]
-    inside = (np.abs(c * dx + s * dy) <= half[box, 0]) & (np.abs(-s * dx + c * dy) <= half[box, 1])
-    inside &= np.abs(pts[idx, 2] - boxes[box, 2]) <= half[box, 2]
-    return np.bincount(box[inside], minlength=M).astype(np.int64)

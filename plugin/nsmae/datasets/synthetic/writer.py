@@ -36,14 +36,13 @@ from nsmae.datasets.synthetic.sensors import (
     CameraSpec,
     LidarSpec,
     make_rig,
-    points_in_boxes,
     render_camera,
     scan_lidar,
 )
 from nsmae.datasets.synthetic.world import EgoRoute, World, WorldConfig, generate_world
 from nsmae.errors import ConfigError
 from nsmae.fileio import atomic_open, atomic_write_text, npz_bytes
-from nsmae.structures import CLASSES, MAP_LAYERS, wrap_angle
+from nsmae.structures import CLASSES, MAP_LAYERS, points_in_boxes, wrap_angle
 
 __all__ = ["SyntheticConfig", "Scene", "build_scene", "render_frame", "generate_dataset", "FORMAT_VERSION"]
 

@@ -30,7 +30,7 @@ from torch import nn
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.embedding import batch_size
 from nsmae.registry import MODELS
-from nsmae.structures import MAP_LAYERS, Geometry, require_classes, to_numpy, transform_boxes
+from nsmae.structures import MAP_LAYERS, Geometry, geometry_context, require_classes, to_numpy, transform_boxes
 from nsmae.typing import Batch, Tensor
 
 __all__ = ["BEVDetector3D", "BEVFusion", "BEVDet", "CenterPoint", "VFFSECOND"]
@@ -90,7 +90,7 @@ class BEVDetector3D(nn.Module):
         heads = {k: v for k, v in heads.items() if v is not None}
         if not heads:
             raise ConfigError(f"{name}: give at least one task head: heads=dict(object=..., map=...)")
-        geo = {} if geometry is None else {"geometry": Geometry.build(geometry, name)}
+        geo = geometry_context(geometry, name)
         self.geometry = geo.get("geometry")
         self.embedding = MODELS.build(embedding, context=geo)
         for m in self.modalities:

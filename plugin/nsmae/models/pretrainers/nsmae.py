@@ -27,7 +27,7 @@ from nsmae.models.renderers.ray_samplers import gather_rays
 from nsmae.models.renderers.targets import make_color_target
 from nsmae.models.view_transforms.lss import project_points_to_depth
 from nsmae.registry import MODELS
-from nsmae.structures import Geometry
+from nsmae.structures import Geometry, geometry_context
 from nsmae.typing import Batch, Tensor
 
 logger = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ class NSMAEPretrainer(nn.Module):
                               "(the embedding network to pre-train); its task heads are not built")
         self.detector_type = detector.get("type")
         geometry = detector.get("geometry", geometry)
-        ctx = {} if geometry is None else {"geometry": Geometry.build(geometry, "NSMAEPretrainer")}
+        ctx = geometry_context(geometry, "NSMAEPretrainer")
         self.geometry = ctx.get("geometry")
         self.embedding = MODELS.build(detector["embedding"], context=ctx)
         maskers = dict(maskers or {})
