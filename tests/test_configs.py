@@ -75,7 +75,7 @@ def test_changing_only_the_geometry_retargets_every_grid(name, synthetic_root):
     assert batch["points"][0][:, 1].abs().max() < 24 and batch["points"][0][:, 0].abs().max() < 16
     if not pillar:
         assert batch["voxel_coords"][:, 1:].max(0).values.tolist() <= [39, 191, 255]
-        assert tuple(batch["depth_bev_target"].shape[-2:]) == g.bev_shape(8) == (24, 32)
+        assert tuple(batch["depth_bev_target"].shape[-2:]) == g.bev_shape(4) == (48, 64)  # the 1 m BEV grid
     if "gt_masks_bev" in batch:
         assert tuple(batch["gt_masks_bev"].shape[-2:]) == g.map_shape == (96, 64)
     losses = model.loss(batch)

@@ -9,7 +9,7 @@ class_names = ["car", "truck", "construction_vehicle", "bus", "trailer", "barrie
                "pedestrian", "traffic_cone"]
 image_size = [64, 176]  # (H, W) after ImageAug3D
 render_stride = 4  # perspective targets at image_size / 4
-bev_stride = 8  # BEV cells per voxel: the sparse encoder's output stride
+bev_stride = 4  # voxels per BEV cell: the sparse encoder's output stride (1 m cells)
 img_norm = dict(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])
 
 # Steps shared by both pipelines (names with a leading underscore are not config keys).

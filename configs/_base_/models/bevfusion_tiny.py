@@ -18,7 +18,7 @@ embedding = dict(
         feature_size=[image_size[0] // 8, image_size[1] // 8],
         zbound=[-10.0, 10.0, 20.0],
         dbound=dbound,
-        bev_stride=bev_stride,  # 2 m cells, the lidar branch's grid
+        bev_stride=bev_stride,  # 1 m cells, the lidar branch's grid
         downsample=1,
     ),
     pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=4),
@@ -26,36 +26,41 @@ embedding = dict(
         type="SparseEncoder",
         in_channels=4,  # the grid is the geometry's sparse_shape: (Z + 1, Y, X) = (41, 256, 256)
         base_channels=8,
-        output_channels=32,
-        encoder_channels=[[8, 8, 16], [16, 16, 32], [32, 32, 64], [64, 64]],
-        encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [0, 1, 1]], [0, 0]],
+        # Three stages, two strided convs: output stride 4 (1 m cells, 64 x 64) with z 41 -> 21 -> 11 -> 4
+        # after conv_out, so 16 x 4 = 64 BEV channels. SECOND's fourth stage (stride 8, 2 m cells) made every
+        # pedestrian, cone and cycle smaller than a cell (docs/benchmarks.md, "Tiny detectors from scratch").
+        output_channels=16,
+        encoder_channels=[[8, 8, 16], [16, 16, 32], [32, 32]],
+        encoder_paddings=[[0, 0, 1], [0, 0, [0, 1, 1]], [0, 0]],
         block_type="basicblock",
     ),
     fuser=dict(type="ConvFuser", in_channels=[camera_channels, 64], out_channels=64),
 )
-# BEV decoder after the fuser (BEVFusion's `decoder`, CenterPoint's pts_backbone + pts_neck): the 2 m
-# fused map -> 1 m (out_size_factor 4 voxels) for the heads. Not pre-trained: fine-tuning initialises it.
+# BEV decoder after the fuser (BEVFusion's `decoder`, CenterPoint's pts_backbone + pts_neck): the 1 m fused
+# map at strides 1 and 2, back to 1 m (out_size_factor 4 voxels) for the heads. Not pre-trained: fine-tuning
+# initialises it.
 out_size_factor = 4
 bev_channels = 64  # channels of the fused map (ConvFuser out_channels; the lidar map alone is also 64)
 decoder = dict(
     backbone=dict(type="SECOND", in_channels=bev_channels, out_channels=[64, 128], layer_nums=[2, 2],
                   layer_strides=[1, 2]),
-    neck=dict(type="SECONDFPN", in_channels=[64, 128], out_channels=[64, 64], upsample_strides=[2, 4]),
+    neck=dict(type="SECONDFPN", in_channels=[64, 128], out_channels=[64, 64], upsample_strides=[1, 2]),
 )
-# CenterPoint's six nuScenes task groups.
+# Three task groups by size (vehicles, road furniture, cycles and people) rather than CenterPoint's six
+# nuScenes groups: each group is a full set of separate heads on the 1 m map, so six groups made the heads
+# two thirds of a training step on the CPU (pillar CenterPoint, 1 thread: 2.8 s -> 1.6 s per batch of 4).
 tasks = [
-    dict(class_names=["car"]),
-    dict(class_names=["truck", "construction_vehicle"]),
-    dict(class_names=["bus", "trailer"]),
-    dict(class_names=["barrier"]),
-    dict(class_names=["motorcycle", "bicycle"]),
-    dict(class_names=["pedestrian", "traffic_cone"]),
+    dict(class_names=["car", "truck", "construction_vehicle", "bus", "trailer"]),
+    dict(class_names=["barrier", "traffic_cone"]),
+    dict(class_names=["motorcycle", "bicycle", "pedestrian"]),
 ]
 object_head = dict(
     type="CenterHead",
     in_channels=128,
     tasks=tasks,
-    common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2)),
+    # SECOND's direction classifier: rot regresses (sin 2yaw, cos 2yaw), `dir` picks the half-turn, so L1 never
+    # averages two opposite headings (docs/method.md, "Heading").
+    common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2), dir=(2, 2)),
     share_conv_channel=64,
     head_conv=32,
     out_size_factor=out_size_factor,

@@ -63,15 +63,19 @@ _C = {name: i for i, name in enumerate(CLASSES)}
 #: box (x and y in [-0.5, 0.5] from its centre, z in [0, 1] from its bottom). Keys: class name, or class
 #: name and style (car body styles, cycles with / without rider).
 PARTS = {
-    "car/0": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.56), ("car_cabin", -0.32, 0.2, -0.45, 0.45, 0.56, 1.0)),
-    "car/1": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.55), ("car_cabin", -0.47, 0.16, -0.45, 0.45, 0.55, 1.0)),
-    "car/2": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.52), ("car_cabin", -0.48, 0.3, -0.47, 0.47, 0.52, 1.0)),
+    # Cars: the cabin sits well behind the middle (a long bonnet ahead of the windscreen, a short boot behind the
+    # rear window), so front and back differ in shape for the lidar as well as in lights for the cameras: a
+    # detector can tell a car's heading from one sweep (docs/dataset_format.md, "Front and back").
+    "car/0": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.56), ("car_cabin", -0.4, 0.1, -0.45, 0.45, 0.56, 1.0)),
+    "car/1": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.55), ("car_cabin", -0.47, 0.06, -0.45, 0.45, 0.55, 1.0)),
+    "car/2": (("car_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.52), ("car_cabin", -0.48, 0.2, -0.47, 0.47, 0.52, 1.0)),
     "truck": (("truck_cab", 0.25, 0.5, -0.49, 0.49, 0.0, 0.8), ("truck_cargo", -0.5, 0.23, -0.5, 0.5, 0.0, 1.0)),
     "construction_vehicle": (("cv_body", -0.5, 0.5, -0.5, 0.5, 0.0, 0.45),
                              ("cv_cab", -0.35, 0.1, -0.5, 0.05, 0.45, 1.0),
                              ("cv_boom", 0.1, 0.5, -0.08, 0.08, 0.45, 0.85)),
-    "bus": (("bus", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
-    "trailer": (("trailer", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
+    # Buses: a roof unit over the rear half; trailers: a low tow bar ahead of the box.
+    "bus": (("bus", -0.5, 0.5, -0.5, 0.5, 0.0, 0.93), ("roof_unit", -0.45, 0.05, -0.35, 0.35, 0.93, 1.0)),
+    "trailer": (("trailer", -0.5, 0.42, -0.5, 0.5, 0.0, 1.0), ("tow_bar", 0.42, 0.5, -0.12, 0.12, 0.08, 0.16)),
     "barrier": (("barrier", -0.5, 0.5, -0.5, 0.5, 0.0, 1.0),),
     "motorcycle/0": (("cycle_frame", -0.5, 0.5, -0.22, 0.22, 0.0, 0.75),
                      ("handlebar", 0.2, 0.35, -0.5, 0.5, 0.75, 1.0)),

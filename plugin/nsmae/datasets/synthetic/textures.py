@@ -20,7 +20,7 @@ __all__ = [
 KINDS = (
     "car_body", "car_cabin", "truck_cab", "truck_cargo", "bus", "trailer", "cv_body", "cv_cab", "cv_boom",
     "barrier", "cycle_frame", "handlebar", "rider", "head", "ped_legs", "ped_torso", "cone_base", "cone_body",
-    "building", "trunk", "canopy",
+    "roof_unit", "tow_bar", "building", "trunk", "canopy",
 )
 KIND_INDEX = {name: i for i, name in enumerate(KINDS)}
 #: Kinds that are scenery (never labelled).
@@ -266,6 +266,16 @@ def _cv_boom(s: _Surface, m):
     s.paint(m & stripe, _DARK)
 
 
+def _roof_unit(s: _Surface, m):
+    """A bus's air-conditioning unit: light grey, darker vents on the sides."""
+    s.paint(m, np.array([0.72, 0.72, 0.7], np.float32))
+    s.paint(m & s.side & (np.abs(((s.along + 0.3) % 0.6) - 0.3) < 0.1), _DARK * 3)
+
+
+def _tow_bar(s: _Surface, m):
+    s.paint(m, _DARK)
+
+
 # ------------------------------------------------------------ road furniture, cycles, people
 def _barrier(s: _Surface, m):
     zr, variants = s.zr, s.variants
@@ -364,5 +374,5 @@ _PAINTERS = {
     "bus": _bus, "trailer": _trailer, "cv_body": _cv_body, "cv_cab": _cv_cab, "cv_boom": _cv_boom,
     "barrier": _barrier, "cycle_frame": _cycle_frame, "handlebar": _handlebar, "rider": _rider, "head": _head,
     "ped_legs": _ped_legs, "ped_torso": _ped_torso, "cone_base": _cone_base, "cone_body": _cone_body,
-    "building": _building, "trunk": _trunk, "canopy": _canopy,
+    "roof_unit": _roof_unit, "tow_bar": _tow_bar, "building": _building, "trunk": _trunk, "canopy": _canopy,
 }
