@@ -96,19 +96,6 @@ _COLUMNS = (("mAP", "mAP"), ("NDS", "NDS"), ("car AP", "car_AP"), ("ped AP", "pe
             ("car AOE", "car_orient_err"), ("car AOE (period pi)", "car_orient_err_pi"), ("map mIoU", "mIoU"))
 
 
-def converged(history: list[tuple[int, float]], tol: float = 0.01) -> bool | None:
-    """The issue's definition: validation mAP moves less than ``tol`` over the last fifth of training
-    (max - min of the evaluations from 80 % of the last step on, the last one included); None with fewer
-    than two evaluations there."""
-    if not history:
-        return None
-    last = history[-1][0]
-    tail = [v for step, v in history if step >= 0.8 * last]
-    if len(tail) < 2:
-        return None
-    return max(tail) - min(tail) < tol
-
-
 def tiny(iters: int | None, data: str, names: list[str] | None, options: list[str], work_root: str) -> None:
     """Train each tiny detector from scratch on ``data`` (resumable: a finished run in ``work_root`` is read
     back, a killed one resumes) and print its metrics, wall time and whether it converged."""
@@ -117,7 +104,7 @@ def tiny(iters: int | None, data: str, names: list[str] | None, options: list[st
     from nsmae import register_all_modules
     from nsmae.config import Config, parse_cfg_options
     from nsmae.runner import Runner
-    from nsmae.visualization.curves import read_log_json
+    from nsmae.visualization.curves import converged, read_log_json
 
     register_all_modules()
     rows = []

@@ -46,7 +46,7 @@ sys.path.insert(0, str(REPO / "plugin"))
 from nsmae.config import Config  # noqa: E402
 from nsmae.errors import ConfigError, DataError, NsmaeError  # noqa: E402
 from nsmae.fileio import atomic_write_json, atomic_write_text  # noqa: E402
-from nsmae.visualization import read_log_json  # noqa: E402
+from nsmae.visualization import converged, read_log_json  # noqa: E402
 
 _REQUIRED = ("pretrain_config", "finetune_config", "data_root", "work_dir")
 
@@ -147,7 +147,8 @@ class Study:
                 diff = {k: (got[k], want[k]) for k in want if want[k] != got[k]}
                 raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
                                   f"asked); move {work} away or pass another --work-dir")
-            return dict(rec["metrics"], train_loss=_final_train_loss(work))
+            return dict(rec["metrics"], train_loss=_final_train_loss(work), _curve=_val_curve(work),
+                        _seconds=rec.get("seconds"))
         if self.report_only:
             return {}
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
@@ -166,8 +167,10 @@ class Study:
             return {}
         metrics = _last_val_metrics(work)
         atomic_write_json(done, {"name": name, "config": config, "seed": seed, "load_from": load_from,
-                                 "options": options, "metrics": metrics, "seconds": round(time.time() - t0, 1)})
-        return dict(metrics, train_loss=_final_train_loss(work))
+                                 "options": options, "metrics": metrics, "seconds": round(time.time() - t0, 1),
+                                 "threads": _threads()})
+        return dict(metrics, train_loss=_final_train_loss(work), _curve=_val_curve(work),
+                    _seconds=round(time.time() - t0, 1))
 
     def pretrain(self, name: str, config: str, seed: int) -> tuple[str, dict]:
         """Pre-train (once per seed) and export the embedding; returns (embedding path, metrics)."""
@@ -194,7 +197,9 @@ class Study:
         options = dict(_data_options(self.cfg), **{
             "train_dataloader.dataset.label_ratio": float(ratio),
             "train_dataloader.dataset.label_seed": int(seed),
-            "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": n, "val_interval": n},
+            # five evaluations (20 % ... 100 % of the run): the learning curves in study.png and the convergence
+            # test (validation mAP moving less than 1 point over the last fifth) come from them
+            "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": n, "val_interval": max(1, n // 5)},
             "checkpoint": {"_delete_": True, "interval": max(1, n // 4), "by_epoch": False, "max_keep_ckpts": 1},
         }, **self.cfg.finetune_options)
         name = f"finetune_{init}{tag}_r{_fmt_ratio(ratio)}_s{seed}"
@@ -263,6 +268,23 @@ def _last_val_metrics(work: Path) -> dict:
     if not vals:
         raise NsmaeError(f"study: {work} has no validation metrics in its *.log.json (did the run validate?)")
     return {k: v for k, v in vals[-1].items() if isinstance(v, (int, float)) and k not in ("epoch", "step", "iter")}
+
+
+def _threads() -> int:
+    """The torch threads a train.py subprocess gets (OMP_NUM_THREADS, else every core)."""
+    try:
+        return int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+    except ValueError:
+        return os.cpu_count() or 1
+
+
+def _val_curve(work: Path, key: str = "mAP") -> list[tuple[int, float]]:
+    """[(iteration, validation ``key``)] of a run, [] where it has none."""
+    try:
+        val = read_log_json(work).get("val", {})
+    except DataError:
+        return []
+    return [(int(s), float(v)) for s, v in (val.get(key) or val.get(f"val/{key}") or [])]
 
 
 def _final_train_loss(work: Path) -> float | None:
@@ -338,13 +360,76 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
     for ratio in ratios:
         a, b = (summary[_fmt_ratio(ratio)][init]["train_loss"] for init in ("scratch", "nsmae"))
         lines.append(f"| {ratio * 100:g} % | {_cell(a, 1.0, len(seeds))} | {_cell(b, 1.0, len(seeds))} |")
+    classes = sorted({k[:-3] for run in runs.values() for k in run if k.endswith("_AP") and k.count("_AP") == 1
+                      and not k.startswith("_")})
+    if classes:
+        lines += ["", "Per-class AP (x 100, mean over the finished seeds), scratch / NS-MAE:", "",
+                  "| labels | " + " | ".join(c for c in classes) + " |", "|" + " --- |" * (1 + len(classes))]
+        for ratio in ratios:
+            r = _fmt_ratio(ratio)
+            cells = []
+            for c in classes:
+                a, b = (_mean_std([runs[f"{init}_r{r}_s{s}"].get(f"{c}_AP") for s in seeds])
+                        for init in ("scratch", "nsmae"))
+                cells.append(f"{a['mean'] * 100:.1f} / {b['mean'] * 100:.1f}" if a["n"] and b["n"] else "-")
+            lines.append(f"| {ratio * 100:g} % | " + " | ".join(cells) + " |")
+    lines += ["", "Converged (validation mAP moving less than 1 point over the last fifth of the fine-tune), "
+              "runs that did / did not / could not tell:", ""]
+    for ratio in ratios:
+        r = _fmt_ratio(ratio)
+        cells = []
+        for init in ("scratch", "nsmae"):
+            flags = [converged(runs[f"{init}_r{r}_s{s}"].get("_curve") or []) for s in seeds]
+            cells.append(f"{init} {sum(f is True for f in flags)} / {sum(f is False for f in flags)} / "
+                         f"{sum(f is None for f in flags)}")
+        lines.append(f"- {ratio * 100:g} %: " + ", ".join(cells))
+    cost = [run.get("_seconds") for run in [*runs.values(), *pre_metrics.values()] if run.get("_seconds")]
+    if cost:
+        lines += ["", f"Cost of the finished runs: {sum(cost) / 3600:.2f} h wall ({len(cost)} runs) at "
+                  f"{_threads()} thread(s) per run on {os.cpu_count()} cores."]
     if pre:
         lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
                   + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]
     atomic_write_text(st.root / "study.md", "\n".join(lines) + "\n")
-    _plot(st.root / "study.png", ratios, summary, [*cfg.metrics, "train_loss"])
+    _plot_curves(st.root / "study.png", ratios, seeds, runs)
+    _plot(st.root / "study_ratios.png", ratios, summary, [*cfg.metrics, "train_loss"])
     print("\n".join(lines))
     print(f"\nstudy: study.json, study.md and study.png written to {st.root}/")
+
+
+def _plot_curves(path: Path, ratios: list[float], seeds: list[int], runs: dict) -> None:
+    """One panel per label ratio: validation mAP against the fine-tune iteration, scratch and NS-MAE, a thin
+    line per seed and a thick one for their mean (where the seeds share evaluation steps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from nsmae.fileio import atomic_open
+
+    fig, axes = plt.subplots(1, len(ratios), figsize=(4.2 * len(ratios), 3.4), squeeze=False, sharey=True)
+    for ax, ratio in zip(axes[0], ratios):
+        r = _fmt_ratio(ratio)
+        for init, colour, label in (("scratch", "tab:blue", "from scratch"), ("nsmae", "tab:orange", "NS-MAE")):
+            curves = [runs[f"{init}_r{r}_s{s}"].get("_curve") or [] for s in seeds]
+            for c in curves:
+                if c:
+                    ax.plot([x for x, _ in c], [y * 100 for _, y in c], color=colour, alpha=0.35, lw=0.8)
+            steps = [x for x, _ in curves[0]] if curves and curves[0] else []
+            if steps and all([x for x, _ in c] == steps for c in curves):
+                ax.plot(steps, [np.mean([c[i][1] for c in curves]) * 100 for i in range(len(steps))],
+                        color=colour, lw=2, marker="o", ms=3, label=label)
+            elif any(curves):
+                ax.plot([], [], color=colour, label=label)
+        ax.set_title(f"{ratio * 100:g} % labels")
+        ax.set_xlabel("fine-tune iteration")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("val mAP x 100")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
+    plt.close(fig)
 
 
 def _plot(path: Path, ratios: list[float], summary: dict, metrics: list[str]) -> None:

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from nsmae.errors import DataError
-from nsmae.visualization import plot_learning_curves, read_log_json
+from nsmae.visualization import converged, plot_learning_curves, read_log_json
 
 
 def _write(path, records, tail=""):
@@ -64,3 +64,14 @@ def test_only_headline_val_metrics_get_a_panel():
     assert headline_val_keys(keys) == ["NDS", "mAP", "mATE", "mIoU", "bev/delta1", "divider/IoU", "per/AbsRel",
                                        "per/RMSE"]
     assert headline_val_keys(keys, limit=3) == ["NDS", "mAP", "mATE"]
+
+
+def test_converged_reads_only_the_last_fifth():
+    # 10 evaluations every 100 steps: the last fifth is steps 800, 900, 1000
+    rising = [(100 * i, 0.05 * i) for i in range(1, 11)]
+    assert converged(rising) is False  # 0.40 -> 0.50 over the last fifth
+    flat_end = [(100 * i, min(0.05 * i, 0.3) + 0.001 * (i % 2)) for i in range(1, 11)]
+    assert converged(flat_end) is True  # 0.300 / 0.301 / 0.300: 0.1 point
+    assert converged(flat_end, tol=0.0005) is False
+    assert converged([(1000, 0.3)]) is None and converged([]) is None
+    assert converged([(500, 0.1), (1000, 0.105)]) is None  # only the last evaluation is in the last fifth

@@ -5,10 +5,10 @@ Everything here draws what it is given (logs, render records, batches and predic
 and loading checkpoints is :mod:`nsmae.apis`.
 """
 
-from nsmae.visualization.curves import plot_learning_curves, read_log_json
+from nsmae.visualization.curves import converged, plot_learning_curves, read_log_json
 from nsmae.visualization.render import pick_rays, plot_rays, plot_render_bev, plot_render_cameras, save_figure
 
 __all__ = [
-    "plot_learning_curves", "read_log_json",
+    "converged", "plot_learning_curves", "read_log_json",
     "pick_rays", "plot_rays", "plot_render_bev", "plot_render_cameras", "save_figure",
 ]

@@ -16,6 +16,23 @@ from nsmae.fileio import atomic_open
 _SKIP = {"mode", "epoch", "inner_iter", "step", "time", "lr"}
 
 
+def converged(curve: list[tuple[int, float]], tol: float = 0.01) -> bool | None:
+    """Whether a validation curve has converged: it moves less than ``tol`` over the last fifth of the run
+    (max - min of the evaluations from 80 % of the last one's step on, both ends included).
+
+    Args:
+        curve: ``[(step, value), ...]`` in step order (``read_log_json(...)["val"]["mAP"]``).
+        tol: the largest movement that counts as converged (0.01 = 1 mAP point).
+
+    Returns:
+        None with fewer than two evaluations in the last fifth (nothing to tell from).
+    """
+    if not curve:
+        return None
+    tail = [v for step, v in curve if step >= 0.8 * curve[-1][0]]
+    return None if len(tail) < 2 else max(tail) - min(tail) < tol
+
+
 def read_log_json(work_dir: str | os.PathLike) -> dict[str, dict[str, list[tuple[int, float]]]]:
     """``{mode: {key: [(step, value), ...]}}`` from every ``*.log.json`` in ``work_dir``.
 
