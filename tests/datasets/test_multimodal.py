@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsmae.datasets import MultiModalDataset, label_subset, multimodal_collate
+from nsmae.datasets import MultiModalDataset, class_balanced_indices, label_subset, multimodal_collate
 from nsmae.errors import ConfigError, DataError
 from nsmae.evaluation.nuscenes import NuScenesMetric, evaluate_nuscenes
 from nsmae.registry import DATASETS, FUNCTIONS
@@ -147,6 +147,32 @@ def test_label_subsets_are_deterministic_and_nested(tmp_path):
     make_dataset(tmp_path, n=3, split="val")
     with pytest.raises(ConfigError, match="label_ratio selects a labelled subset of a train split"):
         MultiModalDataset(tmp_path, "infos_val.json", label_ratio=0.5)
+
+
+def test_class_balanced_sampling_is_cbgs(tmp_path):
+    # Hand-worked: class 0 in samples 0-3, class 1 only in sample 3 -> D = 5 listings, K = 2: each class draws
+    # int(5 / 2) = 2 samples from its own list, so the rare class's sample appears at least twice.
+    idx = class_balanced_indices([[0], [0, 0], [0], [0, 1]], num_classes=2, seed=0)
+    assert len(idx) == 4 and set(idx[:2]) <= {0, 1, 2, 3} and idx[2:].tolist() == [3, 3]
+    assert (idx == 3).sum() >= 2
+    # a class no sample contains draws nothing; K = 3 -> int(5 / 3) = 1 per class with samples
+    assert class_balanced_indices([[0], [0], [0], [0, 1]], num_classes=3, seed=0).tolist()[-1] == 3
+    assert len(class_balanced_indices([[0], [0], [0], [0, 1]], num_classes=3, seed=0)) == 2
+    assert np.array_equal(class_balanced_indices([[0], [0, 1]] * 5, 2, seed=4),
+                          class_balanced_indices([[0], [0, 1]] * 5, 2, seed=4))
+    # The dataset option: every sample has car (30 pts), pedestrian (4) and traffic_cone (2): D = 3 * 6,
+    # K = 10 -> int(18 / 10) = 1 draw for each of the three classes. Without lidar points a class does not count.
+    make_dataset(tmp_path, n=6)
+    ds = MultiModalDataset(tmp_path, "infos_train.json", class_balanced=True, label_seed=1)
+    assert len(ds) == 3 and "class_balanced=True" in repr(ds)
+    doc = json.loads((tmp_path / "infos_train.json").read_text())
+    for s in doc["data_list"]:
+        s["annos"]["num_lidar_pts"] = [30, 0, 0]
+    (tmp_path / "infos_train.json").write_text(json.dumps(doc))
+    assert len(MultiModalDataset(tmp_path, "infos_train.json", class_balanced=True)) == 0  # int(6 / 10) = 0
+    with pytest.raises(ConfigError, match="class_balanced resamples by the labels"):
+        make_dataset(tmp_path, n=2, split="val", with_annos=False)
+        MultiModalDataset(tmp_path, "infos_val.json", class_balanced=True, test_mode=True)
 
 
 def test_test_mode_and_unlabelled(tmp_path):

@@ -16,7 +16,7 @@ from nsmae.datasets.infos import (
     write_infos,
 )
 from nsmae.datasets.mcap import McapDataset
-from nsmae.datasets.multimodal import MultiModalDataset, label_subset
+from nsmae.datasets.multimodal import MultiModalDataset, class_balanced_indices, label_subset
 
 __all__ = [
     "SUPPORTED_VERSIONS",
@@ -27,7 +27,7 @@ __all__ = [
     "check_relative_path",
     "MultiModalDataset",
     "McapDataset",
-    "label_subset",
+    "class_balanced_indices", "label_subset",
     "build_collate",
     "default_collate",
     "multimodal_collate",

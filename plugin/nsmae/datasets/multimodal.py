@@ -59,7 +59,7 @@ from nsmae.structures import (
     wrap_angle,
 )
 
-__all__ = ["MultiModalDataset", "label_subset"]
+__all__ = ["MultiModalDataset", "class_balanced_indices", "label_subset"]
 
 
 def label_subset(n: int, ratio: float, seed: int = 0) -> np.ndarray:
@@ -76,6 +76,34 @@ def label_subset(n: int, ratio: float, seed: int = 0) -> np.ndarray:
     k = min(n, max(1, round(ratio * n)))
     perm = np.random.default_rng(seed).permutation(n)
     return np.sort(perm[:k])
+
+
+def class_balanced_indices(present: Sequence[Sequence[int]], num_classes: int, seed: int = 0) -> np.ndarray:
+    """Class-balanced grouping and sampling (CBGS, Zhu et al. 2019; mmdetection3d's ``CBGSDataset``).
+
+    Each class ``c`` collects the samples that contain it (a sample with three classes is listed three times),
+    and is then drawn, with replacement, ``len(S_c) * (1 / K) / (len(S_c) / D)`` times, so every class with
+    samples contributes ``D / K`` draws: ``D`` the listings of all ``K`` classes together. A class that no
+    sample contains draws nothing (mmdetection3d's division by zero).
+
+    Args:
+        present: per sample, the label indices it contains (repeats allowed).
+        num_classes: K.
+        seed: seed of the draws (the same seed, the same resampled list).
+
+    Returns:
+        (N',) int64 indices into ``present``, class by class in label order.
+    """
+    per_class: list[list[int]] = [[] for _ in range(num_classes)]
+    for i, labels in enumerate(present):
+        for c in sorted({int(c) for c in labels}):
+            if 0 <= c < num_classes:
+                per_class[c].append(i)
+    total = sum(len(v) for v in per_class)
+    rng = np.random.default_rng(seed)
+    out = [rng.choice(np.asarray(v, np.int64), int(len(v) * (1.0 / num_classes) / (len(v) / total)))
+           for v in per_class if v]
+    return np.concatenate(out).astype(np.int64) if out else np.zeros(0, np.int64)
 
 
 def _f64(x) -> np.ndarray:
@@ -95,6 +123,10 @@ class MultiModalDataset(Dataset):
             samples (at least 1) for label-efficient fine-tuning; only on a
             train split. Nested for growing ratios (:func:`label_subset`).
         label_seed: seed of that subset.
+        class_balanced: resample the (labelled) samples with CBGS (:func:`class_balanced_indices`, mmdetection3d's
+            ``CBGSDataset``; seed ``label_seed``): samples with rare classes repeat, so one epoch is longer (about
+            the mean number of classes per sample times the samples). A class counts in a sample where one of
+            its boxes has a lidar point (nuScenes' valid flag).
         cameras: camera names to load, in this order (None: ``metainfo.cameras``).
         max_sweeps: at most this many previous sweeps per sample (None: all the info lists).
         test_mode: False: every sample must have ``annos`` (labels are loaded).
@@ -111,6 +143,7 @@ class MultiModalDataset(Dataset):
 
     def __init__(self, data_root: str | os.PathLike, ann_file: str | os.PathLike, pipeline: Sequence | None = None,
                  load_interval: int = 1, label_ratio: float | None = None, label_seed: int = 0,
+                 class_balanced: bool = False,
                  cameras: Sequence[str] | None = None, max_sweeps: int | None = None, test_mode: bool = False,
                  classes: Sequence[str] | None = None, with_nusc_gt: bool | None = None,
                  geometry: Geometry | Mapping | None = None):
@@ -153,6 +186,18 @@ class MultiModalDataset(Dataset):
                             f"{self.data_list[i]['token']!r}) has no 'annos' ({len(unlabelled)} samples lack them); "
                             f"training needs labels. Set test_mode=True for unlabelled data.")
         self.with_labels = not unlabelled
+        self.class_balanced = bool(class_balanced)
+        if self.class_balanced:
+            if not self.with_labels:
+                raise ConfigError(f"MultiModalDataset: class_balanced resamples by the labels, but {self.ann_file} "
+                                  f"has samples without 'annos'")
+            present = []
+            for i in self.indices:
+                a = self.data_list[int(i)]["annos"]
+                pts = np.asarray(a.get("num_lidar_pts", [1] * len(a["gt_names"])), dtype=np.int64)
+                present.append([self._label_of[n] for n, k in zip(a["gt_names"], pts) if n in self._label_of
+                                and k > 0])
+            self.indices = self.indices[class_balanced_indices(present, len(self.classes), int(label_seed))]
         self.with_nusc_gt = self.test_mode if with_nusc_gt is None else bool(with_nusc_gt)
         ctx = {**geometry_context(geometry, "MultiModalDataset"), "classes": self.classes}
         self.geometry = ctx.get("geometry")
@@ -163,7 +208,7 @@ class MultiModalDataset(Dataset):
 
     def __repr__(self) -> str:
         return (f"MultiModalDataset({self.ann_file}, {len(self)} samples, cameras={self.cameras}, "
-                f"label_ratio={self.label_ratio}, test_mode={self.test_mode})")
+                f"label_ratio={self.label_ratio}, class_balanced={self.class_balanced}, test_mode={self.test_mode})")
 
     def _resolve(self, rel: str, field: str) -> str:
         return str(resolve_path(self.data_root, rel, self.ann_file, field))
