@@ -42,7 +42,7 @@ demo: setup
 		--out $(DEMO_WORK_DIR)/dataset_panel.png
 	@echo "demo: dataset in $(DEMO_DATA)/; in $(DEMO_WORK_DIR)/: study.md (the table), study.json, study.png,"
 	@echo "      pretrain_nsmae_s0/ (NS-MAE run: learning_curves.png, renders/, embedding.pth),"
-	@echo "      finetune_{scratch,nsmae}_r0.1_s0/ (learning_curves.png, show/ boxes, results_nusc.json),"
+	@echo "      finetune_{scratch,nsmae}_r0.25_s0/ (learning_curves.png, show/ boxes, results_nusc.json),"
 	@echo "      dataset_panel.png"
 
 toy-demo: setup

@@ -63,6 +63,7 @@ def load_study(path: str) -> Config:
     cfg.setdefault("pretrain_options", {})
     cfg.setdefault("finetune_options", {})
     cfg.setdefault("finetune_iters", 300)
+    cfg.setdefault("finetune_evals", 5)
     cfg.setdefault("metrics", ["mAP", "NDS"])
     cfg.setdefault("pretrain_metrics", [])
     cfg.setdefault("dataset", None)
@@ -197,9 +198,10 @@ class Study:
         options = dict(_data_options(self.cfg), **{
             "train_dataloader.dataset.label_ratio": float(ratio),
             "train_dataloader.dataset.label_seed": int(seed),
-            # five evaluations (20 % ... 100 % of the run): the learning curves in study.png and the convergence
-            # test (validation mAP moving less than 1 point over the last fifth) come from them
-            "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": n, "val_interval": max(1, n // 5)},
+            # `finetune_evals` evaluations (5: at 20 % ... 100 % of the run): the learning curves in study.png and
+            # the convergence test (validation mAP moving less than 1 point over the last fifth) come from them
+            "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": n,
+                          "val_interval": max(1, n // int(self.cfg.finetune_evals))},
             "checkpoint": {"_delete_": True, "interval": max(1, n // 4), "by_epoch": False, "max_keep_ckpts": 1},
         }, **self.cfg.finetune_options)
         name = f"finetune_{init}{tag}_r{_fmt_ratio(ratio)}_s{seed}"

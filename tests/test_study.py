@@ -150,7 +150,7 @@ def test_report_tabulates_finished_runs_and_trains_nothing(tmp_path, synthetic_r
     options = {f"{k}.dataset.data_root": str(synthetic_root) for k in ("train_dataloader", "val_dataloader",
                                                                         "test_dataloader")}
     options.update({"train_dataloader.dataset.label_ratio": 0.5, "train_dataloader.dataset.label_seed": 0,
-                    "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": 2, "val_interval": 2},
+                    "train_cfg": {"_delete_": True, "by_epoch": False, "max_iters": 2, "val_interval": 1},
                     "checkpoint": {"_delete_": True, "interval": 1, "by_epoch": False, "max_keep_ckpts": 1},
                     "train_dataloader.num_workers": 0, "val_dataloader.num_workers": 0,
                     "model.heads.object.test_cfg.pre_max_size": 50})

@@ -7,10 +7,12 @@ _base_ = ["./bevfusion-tiny_synthetic.py"]
 data_root = "data/synthetic"
 dataset = dict(scenes=10, frames_per_scene=10, sweeps=0, seed=0, workers=2)  # 80 train / 20 val frames
 work_dir = "work_dirs/demo"
-# 25 % = 2 of the 8 training scenes (20 labelled frames): 250 iterations of batch 2 are enough for both inits
-# to detect cars; at 10 % (one scene) and 120 iterations neither had started (mAP 0.0 both ways).
+# 25 % = 2 of the 8 training scenes (20 labelled frames): 200 iterations of batch 2 are enough for both inits
+# to detect cars (a trial: car AP 48 from scratch at 200, 49 at 250); at 10 % (one scene) and 120 iterations
+# neither had started (mAP 0.0 both ways). Four evaluations per fine-tune draw its learning curve.
 ratios = [0.25]
 seeds = [0]
 pretrain_options = {"train_cfg.max_epochs": 8}
-finetune_iters = 250
+finetune_iters = 200
+finetune_evals = 4
 visualize = True  # rendered colour / depth PNGs of the pre-training, boxes drawn for every fine-tune

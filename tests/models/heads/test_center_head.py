@@ -419,3 +419,21 @@ def test_data_errors():
     assert not isinstance(err.value, NsmaeError)
     with pytest.raises(ValueError, match="expected one BEV map, got 2 maps"):
         head([torch.randn(1, 8, 20, 20)] * 2)
+
+
+def test_boxes_whose_size_under_or_overflows_are_dropped():
+    # A log-size of -200 or +200 exps to 0.0 or inf in float32 (seen on an early fine-tune: size [12.1, 0.0, 0.001]);
+    # such a peak is not a box and must not reach the metrics, the others stay.
+    head = _head(test_cfg=dict(score_threshold=0.99))
+    boxes, labels = _scene()
+    targets = head.get_targets([boxes], [labels])
+    preds = _ideal_preds(head, targets)
+    car = targets[0]["ind"][0][0]  # the first car's cell (task 0)
+    ny, nx = preds[0]["dim"].shape[-2:]
+    preds[0]["dim"][0, 1, car // nx, car % nx] = -200.0
+    (pred,) = head.predict(preds)
+    assert (pred["boxes_3d"][:, 3:6] > 0).all() and torch.isfinite(pred["boxes_3d"]).all()
+    assert len(pred["boxes_3d"]) == len(boxes) - 1
+    preds[0]["dim"][0, 1, car // nx, car % nx] = 200.0
+    (pred,) = head.predict(preds)
+    assert len(pred["boxes_3d"]) == len(boxes) - 1

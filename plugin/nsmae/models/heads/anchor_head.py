@@ -520,9 +520,11 @@ class AnchorHead3D(nn.Module):
         results = []
         for cand in self.decode(preds):
             boxes, scores = cand["boxes_3d"], cand["scores"]
+            # a size whose exp under- or overflowed (0 or inf) is not a box: dropped
+            valid = torch.isfinite(boxes[:, :7]).all(1) & (boxes[:, 3:6] > 0).all(1)
             kept_boxes, kept_scores, kept_labels = [], [], []
             for c in range(self.num_classes):
-                mask = scores[:, c] > self.score_thr
+                mask = (scores[:, c] > self.score_thr) & valid
                 b_c, s_c = boxes[mask], scores[mask, c]
                 keep = nms_rotated_bev(b_c, s_c, self.nms_thr)
                 kept_boxes.append(b_c[keep])

@@ -508,7 +508,10 @@ class CenterHead(nn.Module):
             if self.with_velocity:
                 cols.append(gather("vel"))
             boxes = torch.cat(cols, dim=2)  # (B, K, box_dim)
-            keep = (scores > float(cfg["score_threshold"])) & torch.isfinite(boxes[..., :7]).all(2)
+            # a box whose exp(log-size) under- or overflowed (seen early in a fine-tune: a size of 0.0) is not a
+            # box: dropped like a non-finite one, so the metrics never see it
+            keep = ((scores > float(cfg["score_threshold"])) & torch.isfinite(boxes[..., :7]).all(2)
+                    & (boxes[..., 3:6] > 0).all(2))
             if rng is not None and len(rng) == 6:
                 lo = boxes.new_tensor(rng[:3])
                 hi = boxes.new_tensor(rng[3:])

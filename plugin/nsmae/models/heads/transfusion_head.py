@@ -640,7 +640,8 @@ class TransFusionHead(nn.Module):
         score = layer["heatmap"].sigmoid() * preds["query_heatmap_score"] * one_hot  # (B, C, P)
         scores, labels = score.max(dim=1)
         boxes = self.decode_layer(layer)
-        keep = torch.ones_like(scores, dtype=torch.bool)
+        # a size whose exp under- or overflowed (0 or inf) is not a box: dropped
+        keep = torch.isfinite(boxes[..., :7]).all(-1) & (boxes[..., 3:6] > 0).all(-1)
         thr = self.test_cfg["score_threshold"]
         if thr is not None:
             keep &= scores > thr
