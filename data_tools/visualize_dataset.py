@@ -148,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.data_root) if args.data_root else infos.parent
     try:
         ds = MultiModalDataset(root, infos, test_mode=True, max_sweeps=args.max_sweeps, pipeline=[
-            dict(type="LoadMultiViewImages"), dict(type="LoadPoints", time_lag=False), dict(type="LoadMapMasks", geometry=None)])  # the file's own map grid
+            dict(type="LoadMultiViewImages"), dict(type="LoadPoints", time_lag=False),
+            dict(type="LoadMapMasks", geometry=None)])  # the file's own map grid
         item = ds[args.index]
         meta = ds.metainfo
         title = (f"{meta['dataset']} {meta['split']} [{args.index}] token {item['sample_token']}  "

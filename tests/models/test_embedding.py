@@ -2,7 +2,7 @@
 a custom encoder through ``custom_imports``, grid mismatches, missing parts, and the paper-size config.
 
 Compositions come from the tiny base config (``configs/_base_/models/bevfusion_tiny.py``: 64 x 176 images,
-0.25 m voxels in [-32, 32]^2 x [-3, 5], 32 x 32 BEV). Expected shapes are worked out by hand from the
+0.25 m voxels in [-32, 32]^2 x [-3, 5], 64 x 64 BEV of 1 m cells). Expected shapes are worked out by hand from the
 config values; the paper-size parameter counts from the published Swin-T size and per-layer formulas.
 """
 
@@ -129,13 +129,13 @@ def _assert_same_batch(batch: dict, ref: dict) -> None:
 
 
 # Shapes from the tiny config by hand: image features at stride 8 -> 8 x 22; dbound [1, 49, 1] -> 48 bins;
-# C = 32 per height slice, one 20 m slice; LSS cells of 2 m over 64 m -> 32 x 32; voxel grid 41 x 256 x 256
-# -> stride 8 in x, y -> 32 x 32, z 41 -> 21 -> 11 -> 5 -> 2 slices x 32 channels = 64; ConvFuser -> 64.
+# C = 32 per height slice, one 20 m slice; LSS cells of 1 m over 64 m -> 64 x 64; voxel grid 41 x 256 x 256
+# -> stride 4 in x, y (three stages) -> 64 x 64, z 41 -> 21 -> 10 -> 4 slices x 16 channels = 64; ConvFuser -> 64.
 SHAPES = {
     "e_per": (B, N, 32, 48, 8, 22),
     "depth_probs": (B, N, 48, 8, 22),
-    "e_img_bev": (B, 32, 32, 32),
-    "e_lidar_bev": (B, 64, 32, 32),
+    "e_img_bev": (B, 32, 64, 64),
+    "e_lidar_bev": (B, 64, 64, 64),
 }
 
 
@@ -161,13 +161,13 @@ def test_lidar_only_outputs_lidar_keys_and_its_bev(tiny, batch):
     assert set(out) == LIDAR_KEYS | {"bev"}
     assert tuple(out["e_lidar_bev"].shape) == SHAPES["e_lidar_bev"]
     assert out["bev"] is out["e_lidar_bev"]
-    # a BEV cell is the column of 8 x 8 voxels above it: nearly every cell holding a voxel has a non-zero
+    # a BEV cell is the column of 4 x 4 voxels above it: nearly every cell holding a voxel has a non-zero
     # feature (ReLU may zero all 64 channels of a few), and the two samples' maps differ
-    occupied = torch.zeros(B, 32, 32, dtype=torch.bool)
+    occupied = torch.zeros(B, 64, 64, dtype=torch.bool)
     vc = batch["voxel_coords"]
-    occupied[vc[:, 0], vc[:, 2] // 8, vc[:, 3] // 8] = True
+    occupied[vc[:, 0], vc[:, 2] // 4, vc[:, 3] // 4] = True
     active = out["e_lidar_bev"].abs().sum(1) > 0  # (B, Y, X)
-    assert occupied.float().mean() > 0.3 and active[occupied].float().mean() > 0.95
+    assert occupied.float().mean() > 0.1 and active[occupied].float().mean() > 0.95  # 18 % of the 1 m cells
     assert not torch.allclose(out["e_lidar_bev"][0], out["e_lidar_bev"][1])
     _assert_same_batch(batch, ref)
 
@@ -177,7 +177,7 @@ def test_camera_lidar_with_fuser_and_without(tiny, batch, fused):
     assert set(out) == CAMERA_KEYS | LIDAR_KEYS | {"bev"}
     for k, shape in SHAPES.items():
         assert tuple(out[k].shape) == shape, k
-    assert tuple(out["bev"].shape) == (B, 64, 32, 32)
+    assert tuple(out["bev"].shape) == (B, 64, 64, 64)
     # the fuser is BEVFusion's: concat [e_I^BEV; e_L^BEV] -> 3x3 conv -> BN -> ReLU; reference in float64
     f = model.fuser
     x = torch.cat([out["e_img_bev"], out["e_lidar_bev"]], 1).double()  # (B, 32 + 64, Y, X), camera first
@@ -280,10 +280,10 @@ def test_custom_encoder_through_custom_imports_composes(tiny, batch, tmp_path):
 
 def test_bev_grid_mismatch_names_both_shapes(tiny):
     vt = copy.deepcopy(tiny.model.embedding.view_transform)
-    # its own geometry of 0.5 m voxels along x: 4 m cells at bev_stride 8, 16 along x; the lidar grid has 32
+    # its own geometry of 0.5 m voxels along x: 2 m cells at bev_stride 4, 32 along x; the lidar grid has 64
     vt["geometry"] = dict(tiny.geometry, voxel_size=[0.5, 0.25, 0.2])
     # Caught when the model is built, before any data is loaded...
-    with pytest.raises(BuildError, match=r"camera BEV map is \(32, 16\) \(Y, X\) but the lidar BEV map is \(32, 32\)"):
+    with pytest.raises(BuildError, match=r"camera BEV map is \(64, 32\) \(Y, X\) but the lidar BEV map is \(64, 64\)"):
         _build(_parts(tiny, *ALL_PARTS[:-1], view_transform=vt))
     # ... and (same check) at forward, for custom parts that do not state their grid.
     with pytest.raises(ConfigError, match=r"camera BEV map is \(32, 32\) \(Y, X\) but the lidar BEV map is \(32, 16\)"):

@@ -24,6 +24,7 @@ from nsmae.datasets.synthetic import (
     generate_dataset,
     render_frame,
 )
+from nsmae.datasets.synthetic.objects import PARTS
 from nsmae.errors import ConfigError
 from nsmae.ops import box_overlap_bev
 from nsmae.structures import ATTRIBUTES, CLASSES, MAP_LAYERS, NUSCENES_CAMERAS
@@ -190,7 +191,7 @@ def _hand_scene(label="car", size=(4.5, 1.9, 1.6)):
 
 def test_sweeps_map_static_points_onto_the_keyframe(tmp_path):
     cfg = SyntheticConfig(scenes=1, frames_per_scene=2, cameras=1, image_size=(32, 88), sweeps=3, noise=False)
-    info, _ = render_frame(cfg, _hand_scene("bus", (11.0, 2.9, 3.4)), 1, tmp_path)  # a bus is a single box
+    info, _ = render_frame(cfg, _hand_scene("bus", (11.0, 2.9, 3.4)), 1, tmp_path)  # a body and a roof unit
     box = np.asarray(info["annos"]["gt_boxes"][0])
     assert len(info["sweeps"]) == 3
     for k, sw in enumerate(info["sweeps"]):
@@ -201,9 +202,15 @@ def test_sweeps_map_static_points_onto_the_keyframe(tmp_path):
         local = _to_box_frame(mapped, box)
         near = np.all(np.abs(local) <= box[3:6] / 2 + 0.3, axis=1) & (local[:, 2] > -box[5] / 2 + 0.05)
         assert near.sum() > 20
-        # On the parked bus's surface in the keyframe's lidar frame (the ego moved 0.4 m per sweep).
-        rel = np.abs(local[near]) / (box[3:6] / 2)
-        np.testing.assert_allclose(rel.max(axis=1), 1.0, atol=2e-4)
+        # On the surface of one of the parked bus's parts (PARTS: fractions of its box) in the keyframe's lidar
+        # frame (the ego moved 0.4 m per sweep): the part's box-relative |offset| peaks at 1 on some axis.
+        p = local[near] + np.array([0.0, 0.0, box[5] / 2])  # z from the bottom
+        on_surface = np.zeros(len(p), bool)
+        for _, x0, x1, y0, y1, z0, z1 in PARTS["bus"]:
+            lo, hi = box[3:6] * [x0, y0, z0], box[3:6] * [x1, y1, z1]
+            rel = np.abs(p - (lo + hi) / 2) / ((hi - lo) / 2)
+            on_surface |= np.abs(rel.max(axis=1) - 1.0) <= 2e-4
+        assert on_surface.all(), f"{(~on_surface).sum()} of {len(p)} points are on no part's surface"
 
 
 def test_known_point_projects_onto_its_object(tmp_path):
