@@ -11,12 +11,12 @@ of the ``loss*`` terms, ``backward()``; forward and backward are timed separatel
 is reported. Memory: the peak resident set size (``ru_maxrss``).
 
 ``tiny``: each tiny detector config (CenterPoint lidar-only with voxels and with pillars, BEVDet camera-only,
-BEVFusion camera + lidar) trained from scratch on ``--data`` (default ``data/synthetic_study``, the study's
-dataset: ``data_tools/create_synthetic.py --out data/synthetic_study --scenes 36 --val-scenes 12
---frames-per-scene 10 --sweeps 0 --seed 1``, 240 train / 120 val frames) with the config's schedule (or
-``--iters`` iterations), then evaluated on its val split with the configs' metrics: mAP, NDS, car and pedestrian
-AP, car AOE with the devkit's period (2 pi) and with period pi (a front / back flip counts as right), and, for
-BEVFusion, the map mIoU; the wall time of each run and whether it converged (validation mAP moving less than 1 point over the last fifth of training).
+BEVFusion camera + lidar) trained from scratch on ``--data`` (default ``data/synthetic_study``, the study's dataset:
+``data_tools/create_synthetic.py --out data/synthetic_study --scenes 36 --val-scenes 12 --frames-per-scene 10
+--sweeps 0 --seed 1``, 240 train / 120 val frames) with the config's schedule (or ``--iters`` iterations), then
+evaluated on its val split with the configs' metrics: mAP, NDS, car and pedestrian AP, car AOE with the devkit's
+period (2 pi) and with period pi (a front / back flip counts as right), and, for BEVFusion, the map mIoU; the wall
+time of each run and whether it converged (validation mAP moving less than 1 point over the last fifth of training).
 Runs live in ``--work-dir``: a finished one is read back, a killed one resumes.
 
 Run: ``.venv/bin/python benchmarks/bench_detectors.py paper [--steps 2]`` (about 10 GB) and
