@@ -23,8 +23,9 @@ Every run is its own work dir under the study's ``work_dir`` (``pretrain_<name>_
 its ``latest.pth``: run the same command again and the study continues where it stopped.
 
 Outputs in the work dir: ``study.json`` (every run's metrics and the mean / standard deviation over seeds),
-``study.md`` (the table) and ``study.png`` (metrics against the label ratio, scratch vs NS-MAE, error bars
-over seeds); ``ablation.json`` / ``ablation.md`` in ablation mode.
+``study.md`` (the table, per-class AP, which runs converged, the study's cost), ``study.png`` (validation mAP
+against the fine-tune iteration, scratch vs NS-MAE, one panel per label ratio) and ``study_ratios.png``
+(metrics against the label ratio, error bars over seeds); ``ablation.json`` / ``ablation.md`` in ablation mode.
 """
 
 from __future__ import annotations
@@ -396,7 +397,7 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
     _plot_curves(st.root / "study.png", ratios, seeds, runs)
     _plot(st.root / "study_ratios.png", ratios, summary, [*cfg.metrics, "train_loss"])
     print("\n".join(lines))
-    print(f"\nstudy: study.json, study.md and study.png written to {st.root}/")
+    print(f"\nstudy: study.json, study.md, study.png and study_ratios.png written to {st.root}/")
 
 
 def _plot_curves(path: Path, ratios: list[float], seeds: list[int], runs: dict) -> None:
