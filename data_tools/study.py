@@ -150,7 +150,7 @@ class Study:
                 raise ConfigError(f"study: {done} is a finished run with other settings ({diff}, recorded vs "
                                   f"asked); move {work} away or pass another --work-dir")
             return dict(rec["metrics"], train_loss=_final_train_loss(work), _curve=_val_curve(work),
-                        _seconds=rec.get("seconds"))
+                        _cpu_s=(rec.get("seconds") or 0) * rec.get("threads", _threads()))
         if self.report_only:
             return {}
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
@@ -168,11 +168,10 @@ class Study:
         if self.dry_run:
             return {}
         metrics = _last_val_metrics(work)
+        seconds, threads = round(time.time() - t0, 1), _threads()
         atomic_write_json(done, {"name": name, "config": config, "seed": seed, "load_from": load_from,
-                                 "options": options, "metrics": metrics, "seconds": round(time.time() - t0, 1),
-                                 "threads": _threads()})
-        return dict(metrics, train_loss=_final_train_loss(work), _curve=_val_curve(work),
-                    _seconds=round(time.time() - t0, 1))
+                                 "options": options, "metrics": metrics, "seconds": seconds, "threads": threads})
+        return dict(metrics, train_loss=_final_train_loss(work), _curve=_val_curve(work), _cpu_s=seconds * threads)
 
     def pretrain(self, name: str, config: str, seed: int) -> tuple[str, dict]:
         """Pre-train (once per seed) and export the embedding; returns (embedding path, metrics)."""
@@ -386,10 +385,10 @@ def study_mode(st: Study, ratios: list[float], seeds: list[int], inits: tuple[st
             cells.append(f"{init} {sum(f is True for f in flags)} / {sum(f is False for f in flags)} / "
                          f"{sum(f is None for f in flags)}")
         lines.append(f"- {ratio * 100:g} %: " + ", ".join(cells))
-    cost = [run.get("_seconds") for run in [*runs.values(), *pre_metrics.values()] if run.get("_seconds")]
+    cost = [run["_cpu_s"] for run in [*runs.values(), *pre_metrics.values()] if run.get("_cpu_s")]
     if cost:
-        lines += ["", f"Cost of the finished runs: {sum(cost) / 3600:.2f} h wall ({len(cost)} runs) at "
-                  f"{_threads()} thread(s) per run on {os.cpu_count()} cores."]
+        lines += ["", f"Cost of the finished runs: {sum(cost) / 3600:.2f} CPU-hours ({len(cost)} runs; wall time x "
+                  f"the torch threads of each run)."]
     if pre:
         lines += ["", "Pre-training (NS-MAE reconstruction on the val split): "
                   + ", ".join(f"{m} {v['mean']:.3f}" for m, v in pre.items())]

@@ -16,3 +16,21 @@ def test_points_in_boxes_against_a_direct_count():
         local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)  # box frame
         inside = np.all(np.abs(local) <= b[3:6] / 2 + 0.05, axis=1)
         assert counts[k] == inside.sum()
+
+
+def test_valid_box_mask_numpy_and_torch():
+    import torch
+
+    from nsmae.structures import valid_box_mask
+
+    boxes = np.array([[0, 0, 0, 4.0, 2.0, 1.5, 0.3],  # a box
+                      [0, 0, 0, 4.0, 0.0, 1.5, 0.3],  # exp(log-size) underflowed
+                      [0, 0, 0, np.inf, 2.0, 1.5, 0.3],  # overflowed
+                      [np.nan, 0, 0, 4.0, 2.0, 1.5, 0.3],
+                      [0, 0, 0, 4.0, 2.0, 1.5, 0.3]], np.float32)
+    want = [True, False, False, False, True]
+    assert valid_box_mask(boxes).tolist() == want
+    assert valid_box_mask(torch.from_numpy(boxes)).tolist() == want
+    # (B, K, 9) with velocity: only the first seven columns count, a NaN velocity is allowed
+    vel = np.concatenate([boxes, np.full((5, 2), np.nan, np.float32)], 1)[None]
+    assert valid_box_mask(torch.from_numpy(vel)).tolist() == [want]

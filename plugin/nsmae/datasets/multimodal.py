@@ -99,10 +99,9 @@ def class_balanced_indices(present: Sequence[Sequence[int]], num_classes: int, s
         for c in sorted({int(c) for c in labels}):
             if 0 <= c < num_classes:
                 per_class[c].append(i)
-    total = sum(len(v) for v in per_class)
+    draws = sum(len(v) for v in per_class) // num_classes  # len(S_c) * (1 / K) / (len(S_c) / D) = D / K
     rng = np.random.default_rng(seed)
-    out = [rng.choice(np.asarray(v, np.int64), int(len(v) * (1.0 / num_classes) / (len(v) / total)))
-           for v in per_class if v]
+    out = [rng.choice(np.asarray(v, np.int64), draws) for v in per_class if v]
     return np.concatenate(out).astype(np.int64) if out else np.zeros(0, np.int64)
 
 

@@ -28,7 +28,14 @@ Every layer may import from here; this package imports nothing of nsmae but :mod
 """
 
 from nsmae.structures.arrays import to_numpy
-from nsmae.structures.boxes import box_corners, points_in_boxes, transform_boxes, transform_points, wrap_angle
+from nsmae.structures.boxes import (
+    box_corners,
+    points_in_boxes,
+    transform_boxes,
+    transform_points,
+    valid_box_mask,
+    wrap_angle,
+)
 from nsmae.structures.classes import (
     ATTRIBUTES,
     CLASSES,
@@ -68,6 +75,7 @@ __all__ = [
     "CLASSES", "MAP_LAYERS", "ATTRIBUTES", "DEFAULT_ATTRIBUTE", "KITTI_CLASSES", "NUSCENES_CAMERAS",
     "check_same_classes", "require_classes", "box_corners", "wrap_angle", "transform_points", "transform_boxes",
     "points_in_boxes",
+    "valid_box_mask",
     "to_numpy", "Geometry", "grid_cells", "geometry_context", "FROM_CONTEXT",
     # nuScenes boxes (structures/nuscenes.py)
     "rotmat_to_quaternion", "quaternion_to_rotmat", "lidar_boxes_to_global", "global_boxes_to_lidar",

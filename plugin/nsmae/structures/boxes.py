@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-__all__ = ["box_corners", "wrap_angle", "transform_points", "transform_boxes", "points_in_boxes"]
+__all__ = ["box_corners", "wrap_angle", "valid_box_mask", "transform_points", "transform_boxes", "points_in_boxes"]
 
 
 def box_corners(boxes) -> np.ndarray:
@@ -32,6 +32,15 @@ def box_corners(boxes) -> np.ndarray:
 def wrap_angle(yaw):
     """Wrap angles (float, NumPy array or tensor) to [-pi, pi)."""
     return (yaw + math.pi) % (2 * math.pi) - math.pi
+
+
+def valid_box_mask(boxes):
+    """(...,) True where a box (NumPy array or tensor, (..., >= 7)) is one: ``(x, y, z, dx, dy, dz, yaw)`` finite
+    and every size > 0. A decoder's ``exp(log-size)`` under- or overflows to 0 or inf early in training; such a
+    prediction is dropped before NMS and the metrics (which refuse it)."""
+    b = boxes[..., :7]
+    finite = b.isfinite() if hasattr(b, "isfinite") else np.isfinite(b)
+    return finite.all(-1) & (b[..., 3:6] > 0).all(-1)
 
 
 def transform_points(xyz: np.ndarray, t: np.ndarray) -> np.ndarray:

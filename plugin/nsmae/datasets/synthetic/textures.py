@@ -272,10 +272,6 @@ def _roof_unit(s: _Surface, m):
     s.paint(m & s.side & (np.abs(((s.along + 0.3) % 0.6) - 0.3) < 0.1), _DARK * 3)
 
 
-def _tow_bar(s: _Surface, m):
-    s.paint(m, _DARK)
-
-
 # ------------------------------------------------------------ road furniture, cycles, people
 def _barrier(s: _Surface, m):
     zr, variants = s.zr, s.variants
@@ -325,7 +321,8 @@ def _ped_torso(s: _Surface, m):
             np.array([0.1, 0.1, 0.12], np.float32))  # backpack
 
 
-def _cone_base(s: _Surface, m):
+def _dark(s: _Surface, m):
+    """Plain near-black parts: a cone's base, a trailer's tow bar."""
     s.paint(m, _DARK)
 
 
@@ -373,6 +370,6 @@ _PAINTERS = {
     "car_body": _car_body, "car_cabin": _car_cabin, "truck_cab": _truck_cab, "truck_cargo": _truck_cargo,
     "bus": _bus, "trailer": _trailer, "cv_body": _cv_body, "cv_cab": _cv_cab, "cv_boom": _cv_boom,
     "barrier": _barrier, "cycle_frame": _cycle_frame, "handlebar": _handlebar, "rider": _rider, "head": _head,
-    "ped_legs": _ped_legs, "ped_torso": _ped_torso, "cone_base": _cone_base, "cone_body": _cone_body,
-    "roof_unit": _roof_unit, "tow_bar": _tow_bar, "building": _building, "trunk": _trunk, "canopy": _canopy,
+    "ped_legs": _ped_legs, "ped_torso": _ped_torso, "cone_base": _dark, "cone_body": _cone_body,
+    "roof_unit": _roof_unit, "tow_bar": _dark, "building": _building, "trunk": _trunk, "canopy": _canopy,
 }

@@ -55,7 +55,7 @@ from nsmae.models.heads.bev_seg_head import sigmoid_focal_loss
 from nsmae.ops.box_iou import box_iou_rotated_bev
 from nsmae.ops.nms import nms_rotated_bev
 from nsmae.registry import MODELS
-from nsmae.structures import Geometry, require_classes, wrap_angle
+from nsmae.structures import Geometry, require_classes, valid_box_mask, wrap_angle
 from nsmae.typing import Tensor
 
 __all__ = [
@@ -520,8 +520,7 @@ class AnchorHead3D(nn.Module):
         results = []
         for cand in self.decode(preds):
             boxes, scores = cand["boxes_3d"], cand["scores"]
-            # a size whose exp under- or overflowed (0 or inf) is not a box: dropped
-            valid = torch.isfinite(boxes[:, :7]).all(1) & (boxes[:, 3:6] > 0).all(1)
+            valid = valid_box_mask(boxes)
             kept_boxes, kept_scores, kept_labels = [], [], []
             for c in range(self.num_classes):
                 mask = (scores[:, c] > self.score_thr) & valid

@@ -49,7 +49,7 @@ from nsmae.models.heads.utils import merge_cfg
 from nsmae.models.layers import BN2D_MMDET3D, BN2D_TORCH, RELU_INPLACE, ConvModule
 from nsmae.ops.nms import circle_nms, nms_rotated_bev
 from nsmae.registry import MODELS
-from nsmae.structures import Geometry, require_classes, wrap_angle
+from nsmae.structures import Geometry, require_classes, valid_box_mask, wrap_angle
 from nsmae.typing import Tensor
 
 __all__ = ["CenterHead", "SeparateHead", "gaussian_focal_loss"]
@@ -508,10 +508,7 @@ class CenterHead(nn.Module):
             if self.with_velocity:
                 cols.append(gather("vel"))
             boxes = torch.cat(cols, dim=2)  # (B, K, box_dim)
-            # a box whose exp(log-size) under- or overflowed (seen early in a fine-tune: a size of 0.0) is not a
-            # box: dropped like a non-finite one, so the metrics never see it
-            keep = ((scores > float(cfg["score_threshold"])) & torch.isfinite(boxes[..., :7]).all(2)
-                    & (boxes[..., 3:6] > 0).all(2))
+            keep = (scores > float(cfg["score_threshold"])) & valid_box_mask(boxes)
             if rng is not None and len(rng) == 6:
                 lo = boxes.new_tensor(rng[:3])
                 hi = boxes.new_tensor(rng[3:])

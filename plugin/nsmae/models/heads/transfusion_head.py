@@ -60,7 +60,7 @@ from nsmae.ops.assignment import linear_sum_assignment
 from nsmae.ops.box_iou import box_iou_3d, box_iou_rotated_bev
 from nsmae.ops.nms import batched_nms_rotated_bev, circle_nms
 from nsmae.registry import MODELS
-from nsmae.structures import Geometry, require_classes
+from nsmae.structures import Geometry, require_classes, valid_box_mask
 from nsmae.typing import Tensor
 
 __all__ = [
@@ -640,8 +640,7 @@ class TransFusionHead(nn.Module):
         score = layer["heatmap"].sigmoid() * preds["query_heatmap_score"] * one_hot  # (B, C, P)
         scores, labels = score.max(dim=1)
         boxes = self.decode_layer(layer)
-        # a size whose exp under- or overflowed (0 or inf) is not a box: dropped
-        keep = torch.isfinite(boxes[..., :7]).all(-1) & (boxes[..., 3:6] > 0).all(-1)
+        keep = valid_box_mask(boxes)
         thr = self.test_cfg["score_threshold"]
         if thr is not None:
             keep &= scores > thr
