@@ -3,9 +3,11 @@
 
     python data_tools/export_embedding.py work_dirs/<pretrain>/latest.pth embedding.pth
 
-The output holds only the ``embedding.*`` weights, under the detector's own
-keys, so a fine-tune config loads it with ``load_from = 'embedding.pth'`` and
-the runner reports no missing embedding key (only the task heads start fresh).
+The output holds only the pre-trained ``embedding.*`` weights, under the detector's own
+keys, so a fine-tune config loads it with ``load_from = 'embedding.pth'``. Parts the
+checkpoint records as not pre-trained (``NSMAEPretrainer.not_pretrained``: the fuser
+when BEV depth is rendered from the concatenated branch maps, as the paper) are left
+out, and the fine-tune initialises them as a scratch run does.
 """
 
 import argparse
@@ -21,7 +23,10 @@ from nsmae.runner.checkpoint import extract_state_dict, load_checkpoint_file
 def export_embedding(ckpt_path: str, out_path: str) -> int:
     ckpt = load_checkpoint_file(ckpt_path)
     state = extract_state_dict(ckpt, ckpt_path)
-    emb = {k: v for k, v in state.items() if k.startswith("embedding.")}
+    # Parts of the embedding no reconstruction loss trained (the fuser, when BEV depth is rendered from the
+    # concatenated branch maps) are left out: the fine-tune initialises them as a scratch run does.
+    skip = tuple((state.get("_extra_state") or {}).get("not_pretrained", ()))
+    emb = {k: v for k, v in state.items() if k.startswith("embedding.") and not k.startswith(skip)}
     if not emb:
         raise NsmaeError(f"{ckpt_path} has no 'embedding.*' weights: is it an NSMAEPretrainer (or detector) "
                          f"checkpoint? Its keys start with {sorted({k.split('.')[0] for k in state})[:8]}")

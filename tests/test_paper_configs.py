@@ -155,7 +155,10 @@ def _check_pretrain(cfg: Config, path: Path):
     losses = {k: v for k, v in (m.get("losses") or {}).items() if v}
     heads = {k for k, v in (m.get("render_heads") or {}).items() if v}
     if "ablation_paper" in path.parts:  # the row's name says what it has (Table 6)
-        assert bool(maskers) == ("nomask" not in name), name
+        # "no mask" rows mask neither images nor voxels; the depth-aware LSS's lidar depth input (the D^PER
+        # targets) is 90 % masked in every row
+        assert bool({"img", "voxel"} & set(maskers)) == ("nomask" not in name), name
+        assert maskers["depth"] == dict(type="DepthPointMasker", ratio=0.9), name
         targets = path.stem.split("_")[-1]  # color / depth-per / depth-bev / depth-per-bev / color-depth-per-bev
         want = {k for k, tag in (("color", "color"), ("depth_per", "per"), ("depth_bev", "bev")) if tag in targets}
         assert set(losses) == want, name
@@ -164,6 +167,8 @@ def _check_pretrain(cfg: Config, path: Path):
     if "img" in maskers:
         h = _step(cfg, "ImageAug3D")["final_dim"][0]
         assert maskers["img"]["ratio"] == 0.5 and maskers["img"]["patch_size"] == (4 if h == 128 else 8)
+    if _embedding(cfg).get("view_transform") and _embedding(cfg)["view_transform"].get("depth_input"):
+        assert maskers["depth"] == dict(type="DepthPointMasker", ratio=0.9), name  # SPEC: 90 % of the depth input
     if "voxel" in maskers:
         assert maskers["voxel"]["type"] in ("VoxelMasker", "RangeAwareVoxelMasker")
         if maskers["voxel"]["type"] == "VoxelMasker":
@@ -175,7 +180,8 @@ def _check_pretrain(cfg: Config, path: Path):
         if _data_root(cfg) == "data/nuscenes":
             assert loss["weight"] == weight_of[k], (k, loss["weight"])
     # what is validated, selected and early-stopped on is a view that is rendered
-    views = set(cfg.val_evaluator["views"])
+    evaluators = cfg.val_evaluator if isinstance(cfg.val_evaluator, list) else [cfg.val_evaluator]
+    views = {v for e in evaluators for v in e.get("views", ("per",))}
     assert views <= heads
     for key in (cfg.checkpoint.get("save_best"), (cfg.get("early_stopping") or {}).get("monitor")):
         assert key is None or key.split("/")[0] in views
@@ -402,7 +408,10 @@ def test_nsmae_export_loads_into_the_finetune_config(pre, fine, tmp_path):
     detector = build_model(_cfg(fine))
     report = load_weights(detector, path)
     assert report["unexpected"] == [] and report["shape_mismatch"] == []
-    assert report["missing"] and all(k.startswith(("decoder.", "heads.")) for k in report["missing"])
+    # the decoder and heads start fresh, and so does the fuser where no pre-training loss reached it (BEV depth
+    # rendered from the concatenated branch maps, the paper's protocol)
+    fresh = ("decoder.", "heads.", *pretrainer.not_pretrained())
+    assert report["missing"] and all(k.startswith(fresh) for k in report["missing"])
     own = detector.state_dict()
     for k, v in pretrainer.embedding_state_dict().items():
         assert torch.equal(own[k], v), k

@@ -4,7 +4,8 @@
 _base_ = ["./nsmae_bevfusion-tiny_pretrain_synthetic.py"]
 
 model = dict(
-    detector=dict(type="BEVDet", embedding=dict(pts_voxel_encoder=None, pts_middle_encoder=None, fuser=None)),
-    maskers=dict(voxel=None),
+    detector=dict(type="BEVDet", embedding=dict(pts_voxel_encoder=None, pts_middle_encoder=None, fuser=None,
+                                                view_transform=dict(depth_input=False))),
+    maskers=dict(voxel=None, depth=None),
     render_heads=dict(bev=dict(in_channels=camera_channels)),
 )

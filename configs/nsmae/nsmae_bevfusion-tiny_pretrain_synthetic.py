@@ -1,7 +1,9 @@
 # NS-MAE pre-training of the tiny BEVFusion-like embedding on the embedded synthetic
 # dataset (CPU size). The paper's recipe (docs/method.md, "Pipeline" to "Hyper-parameters") at small scale: 50 %
-# of 4x4 image patches and 90 % of the non-empty voxels masked; colour, perspective
-# depth and BEV depth rendered and supervised (p = 2, 1, 1).
+# of 4x4 image patches, 90 % of the non-empty voxels and 90 % of the lidar depth points the depth-aware LSS
+# reads masked; colour, perspective depth and BEV depth rendered and supervised (p = 2, 1, 1). BEV depth is
+# rendered from the concatenated branch embeddings [e_I^BEV; e_L^BEV] (32 + 64 channels), as the paper; the
+# post-fuser variant is nsmae_bevfusion-tiny-postfuser_pretrain_synthetic.py.
 #
 # Loss weights: the paper's 1e4 / 1e-2 / 1e-2 make the colour term about 1e6 times the
 # depth terms at this scale, and colour alone is rendered best with all density in the
@@ -22,11 +24,13 @@ model = dict(
     maskers=dict(
         img=dict(type="ImagePatchMasker", patch_size=4, ratio=0.5),
         voxel=dict(type="VoxelMasker", ratio=0.9),
+        depth=dict(type="DepthPointMasker", ratio=0.9),  # the depth-aware LSS's lidar input (SPEC: 0.9)
     ),
+    bev_input="concat",
     render_heads=dict(
         per=dict(type="PerspectiveRenderHead", in_channels=camera_channels, hidden_channels=32, num_layers=1,
                  dbound=dbound, out_channels=3, upsample=2, sigma_activation=sigma_activation),
-        bev=dict(type="BEVRenderHead", in_channels=64, hidden_channels=32, num_layers=1,
+        bev=dict(type="BEVRenderHead", in_channels=camera_channels + 64, hidden_channels=32, num_layers=1,
                  sigma_activation=sigma_activation),  # one height bin per voxel layer of the geometry
     ),
     losses=dict(

@@ -5,7 +5,7 @@ _base_ = ["./nsmae_bevfusion-tiny_pretrain_synthetic.py"]
 model = dict(
     detector=dict(type="CenterPoint",
                   embedding=dict(img_backbone=None, img_neck=None, view_transform=None, fuser=None)),
-    maskers=dict(img=None),
+    maskers=dict(img=None, depth=None),
     render_heads=dict(per=None, bev=dict(in_channels=64)),
     losses=dict(color=None, depth_per=None),
 )

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nsmae.errors import ConfigError
+from nsmae.errors import ConfigError, DataError
 from nsmae.pipelines import MakeDepthTargets, project_to_images
 from nsmae.structures import Geometry
 
@@ -133,3 +133,65 @@ def test_project_to_images_and_config_errors():
         MakeDepthTargets(geometry=Geometry([0, 0, -2, 4, 4, 2], [1, 1, 0.5]), bev_downsample=3)
     with pytest.raises(ConfigError, match=r"along x .* \[0, 4\) is 2.66667 cells of 1.5, not a whole number"):
         MakeDepthTargets(geometry=dict(point_cloud_range=[0, 0, -2, 4, 4, 2], voxel_size=[1.5, 1, 0.5]))
+
+
+def reference_intensity(points, res, k, min_depth, lo=0.0, hi=1.0):
+    """One point at a time, in float64: the intensity of the nearest point of each target cell."""
+    l2i = res["lidar2img"][0].astype(np.float64)
+    h, w = res["img_shape"][0]
+    best: dict[tuple[int, int], tuple[float, float]] = {}
+    for p in points.astype(np.float64):
+        c = l2i @ np.append(p[:3], 1.0)
+        d = c[2]
+        if d <= min_depth:
+            continue
+        u, v = c[0] / d, c[1] / d
+        if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+            continue
+        cell = (math.floor((v + 0.5) / k), math.floor((u + 0.5) / k))
+        if d < best.get(cell, (np.inf, 0.0))[0]:
+            best[cell] = (d, (p[3] - lo) / (hi - lo))
+    out = np.zeros((math.ceil(h / k), math.ceil(w / k)))
+    for (r, c), (_, i) in best.items():
+        out[r, c] = i
+    return out
+
+
+def test_intensity_targets_follow_the_depth_targets_point():
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform([-3, -8, -4], [30, 8, 4], (2000, 3)), rng.uniform(0, 255, (2000, 1)),
+                          np.zeros((2000, 1))], 1).astype(np.float32)
+    res = _results(pts)
+    res.update(point_features=["x", "y", "z", "intensity", "time_lag"], intensity_range=[0.0, 255.0])
+    geometry = Geometry([0.0, -8.0, -4.0, 32.0, 8.0, 4.0], [1.0, 1.0, 0.5])
+    out = MakeDepthTargets(downsample=4, min_depth=0.1, geometry=geometry, intensity=True)(res)
+    ref = reference_intensity(pts, res, 4, 0.1, 0.0, 255.0)
+    np.testing.assert_allclose(out["intensity_per_target"], ref[None], atol=1e-6)
+    np.testing.assert_array_equal(out["intensity_per_valid"], out["depth_per_valid"])
+    # BEV: the intensity of the highest point of each 1 m column, by a per-column loop in float64.
+    want = np.zeros((16, 32))
+    top = np.full((16, 32), -np.inf)
+    for x, y, z, i, _ in pts.astype(np.float64):
+        cx, cy = math.floor(x - 0.0), math.floor(y + 8.0)
+        if 0 <= cx < 32 and 0 <= cy < 16 and -4 <= z < 4 and z > top[cy, cx]:
+            top[cy, cx], want[cy, cx] = z, i / 255.0
+    np.testing.assert_allclose(out["intensity_bev_target"], want, atol=1e-6)
+    np.testing.assert_array_equal(out["intensity_bev_valid"], out["depth_bev_valid"])
+    assert out["intensity_bev_valid"].sum() > 100
+    # Already normalised by LoadPoints: not mapped twice.
+    res2 = _results(pts * np.array([1, 1, 1, 1 / 255.0, 1], np.float32))
+    res2.update(point_features=["x", "y", "z", "intensity", "time_lag"], intensity_range=[0.0, 255.0],
+                intensity_normalized=True)
+    out2 = MakeDepthTargets(downsample=4, min_depth=0.1, geometry=None, intensity=True)(res2)
+    np.testing.assert_allclose(out2["intensity_per_target"], ref[None], atol=1e-6)
+
+
+def test_intensity_errors_name_the_problem():
+    pts = np.array([[10.0, 0.0, 0.0, 200.0, 0.0]], np.float32)
+    res = _results(pts)
+    res.update(point_features=["x", "y", "z", "intensity", "time_lag"], intensity_range=[0.0, 1.0])
+    with pytest.raises(DataError, match=r"span \[200, 200\].*intensity_range \[0, 1\]"):
+        MakeDepthTargets(geometry=None, intensity=True)(res)
+    res.update(point_features=["x", "y", "z", "ring", "time_lag"])
+    with pytest.raises(DataError, match="no 'intensity' column"):
+        MakeDepthTargets(geometry=None, intensity=True)(res)

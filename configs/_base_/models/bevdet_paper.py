@@ -4,6 +4,8 @@
 _base_ = ["./centerpoint_paper.py"]
 model = dict(
     type="BEVDet",
-    embedding=dict(_delete_=True, **{k: v for k, v in embedding.items() if not k.startswith("pts_") and k != "fuser"}),
+    # Camera only: no lidar branch, no fuser, and an LSS without the lidar depth input.
+    embedding=dict(_delete_=True, **{k: dict(v, depth_input=False) if k == "view_transform" else v
+                                     for k, v in embedding.items() if not k.startswith("pts_") and k != "fuser"}),
     decoder=dict(backbone=dict(in_channels=camera_channels)),
 )

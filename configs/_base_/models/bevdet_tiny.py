@@ -3,7 +3,8 @@
 _base_ = ["./bevfusion_tiny.py"]
 model = dict(
     type="BEVDet",
-    embedding=dict(pts_voxel_encoder=None, pts_middle_encoder=None, fuser=None),
+    embedding=dict(pts_voxel_encoder=None, pts_middle_encoder=None, fuser=None,
+                   view_transform=dict(depth_input=False)),  # camera only: no lidar depth input
     decoder=dict(backbone=dict(in_channels=camera_channels)),
     heads=dict(map=None),
 )

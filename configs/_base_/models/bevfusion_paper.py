@@ -30,6 +30,7 @@ embedding = dict(
         dbound=dbound,
         bev_stride=bev_stride,  # 0.6 m cells (180 x 180), splatted on 0.3 m cells and downsampled
         downsample=lss_downsample,
+        depth_input=True,  # BEVFusion's camera + lidar DepthLSSTransform (the projected lidar depth as input)
     ),
     pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=5),  # x, y, z, intensity, time lag
     pts_middle_encoder=dict(

@@ -20,6 +20,9 @@ embedding = dict(
         dbound=dbound,
         bev_stride=bev_stride,  # 1 m cells, the lidar branch's grid
         downsample=1,
+        # BEVFusion's camera + lidar DepthLSSTransform: the lidar points projected into each image are a
+        # second input of the depth net (NS-MAE masks 90 % of them in pre-training).
+        depth_input=True,
     ),
     pts_voxel_encoder=dict(type="HardSimpleVFE", num_features=4),
     pts_middle_encoder=dict(

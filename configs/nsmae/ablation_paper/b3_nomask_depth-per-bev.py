@@ -1,3 +1,5 @@
 # Table 6, B3 at the paper's scale (BEVFusion LC, 1 sweep, 128 x 352): no masking, D^PER + D^BEV.
+# "No masking" is of the images and voxels; the depth-aware LSS's lidar depth input stays 90 % masked in every
+# row, since those points are the D^PER targets (unmasked, the camera branch would be handed them).
 _base_ = ["../nsmae_bevfusion-swint_1sweep-128x352_pretrain_nuscenes.py"]
-model = dict(maskers=dict(_delete_=True), losses=dict(color=None))
+model = dict(maskers=dict(img=None, voxel=None), losses=dict(color=None))

@@ -85,7 +85,8 @@ _LIST_KEYS = ("gt_kitti_anno", "gt_nusc_boxes")
 _STACK_KEYS = (
     "cam_intrinsic", "cam2lidar", "lidar2cam", "lidar2img", "cam2ego", "img_aug_matrix", "lidar_aug_matrix",
     "lidar2ego", "ego2global", "ego_translation", "img_shape", "depth_per_target", "depth_per_valid",
-    "depth_bev_target", "depth_bev_valid", "img_norm_mean", "img_norm_std",
+    "depth_bev_target", "depth_bev_valid", "intensity_per_target", "intensity_per_valid", "intensity_bev_target",
+    "intensity_bev_valid", "img_norm_mean", "img_norm_std",
 )
 _VOXEL_KEYS = ("voxels", "voxel_coords", "num_points")
 

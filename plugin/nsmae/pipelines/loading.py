@@ -286,6 +286,7 @@ class LoadPoints:
         results["points"] = np.ascontiguousarray(points)
         results["point_features"] = feat_names
         results["time_lag_dim"] = len(feat_names) - 1 if self.time_lag else None
+        results["intensity_normalized"] = bool(self.normalize_intensity and "intensity" in feat_names)
         results["num_nonfinite_points"] = dropped
         results["num_points_per_cloud"] = counts
         return results

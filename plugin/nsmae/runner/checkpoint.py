@@ -83,7 +83,9 @@ def extract_state_dict(ckpt: Mapping, path: str | os.PathLike = "<checkpoint>") 
             break
     else:
         sd = ckpt
-    bad = [k for k, v in sd.items() if not isinstance(v, torch.Tensor)]
+    # A module's get_extra_state() is saved under "<prefix>_extra_state" (NSMAEPretrainer records there which
+    # embedding parts were not pre-trained).
+    bad = [k for k, v in sd.items() if not isinstance(v, torch.Tensor) and not k.endswith("_extra_state")]
     if bad:
         raise CheckpointError(
             f"checkpoint {path}: no state_dict found (entries such as {bad[:3]} are not tensors)"
@@ -131,9 +133,9 @@ def load_weights(
     own = model.state_dict()
     mismatch = [
         f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(own[k].shape)}"
-        for k, v in sd.items() if k in own and own[k].shape != v.shape
+        for k, v in sd.items() if k in own and isinstance(v, torch.Tensor) and own[k].shape != v.shape
     ]
-    sd = {k: v for k, v in sd.items() if not (k in own and own[k].shape != v.shape)}
+    sd = {k: v for k, v in sd.items() if not (k in own and isinstance(v, torch.Tensor) and own[k].shape != v.shape)}
     result = model.load_state_dict(sd, strict=False)
     report = {
         "missing": list(result.missing_keys),

@@ -1,5 +1,6 @@
 """NS-MAE pre-trained embedding weights load into each detector by key: zero missing embedding keys, nothing
-unexpected, and only the task side (decoder.*, heads.*) newly initialised; the loaded values are the
+unexpected, and only the task side (decoder.*, heads.*, and the fuser where pre-training did not train it) newly
+initialised; the loaded values are the
 pre-trained ones. Also for the paper-size BEVFusion (construction only: no step)."""
 
 from pathlib import Path
@@ -34,8 +35,12 @@ def test_exported_embedding_loads_with_only_the_task_side_new(pre, fine, tmp_pat
     detector = build_model(Config.fromfile(str(REPO / fine)))
     report = load_weights(detector, path)
     assert report["unexpected"] == [] and report["shape_mismatch"] == []
-    assert not [k for k in report["missing"] if k.startswith("embedding.")]
-    assert report["missing"] and all(k.startswith(("decoder.", "heads.")) for k in report["missing"])
+    # the only embedding part left fresh is one no pre-training loss reached (the fuser, when BEV depth is
+    # rendered from the concatenated branch maps)
+    assert not [k for k in report["missing"] if k.startswith("embedding.")
+                and not k.startswith(tuple(pretrainer.not_pretrained()))]
+    assert report["missing"] and all(k.startswith(("decoder.", "heads.", *pretrainer.not_pretrained()))
+                                     for k in report["missing"])
     assert {k.split(".")[0] for k in report["missing"]} >= {"heads"}
     own = detector.state_dict()
     for k, v in pretrainer.embedding_state_dict().items():

@@ -73,8 +73,13 @@ def test_freeze_really_freezes(tiny_pretrain_cfg):
         _build(tiny_pretrain_cfg, {**cfg, "freeze": ["embedding.pts_middel_encoder"]})
 
 
-def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretrain_cfg):
-    model = build_model(tiny_pretrain_cfg)
+@pytest.mark.parametrize("bev_input", ["concat", "fused"])
+def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretrain_cfg, bev_input):
+    cfg = copy.deepcopy(tiny_pretrain_cfg.model)
+    cfg["bev_input"] = bev_input
+    if bev_input == "fused":
+        cfg["render_heads"]["bev"]["in_channels"] = 64
+    model = _build(tiny_pretrain_cfg, cfg)
     path = tmp_path / "embedding.pth"
     model.export_embedding(path)
 
@@ -86,10 +91,16 @@ def test_exported_embedding_loads_into_the_detector_layout(tmp_path, tiny_pretra
 
     det = Detector()
     report = load_weights(det, path)
-    assert [k for k in report["missing"] if k.startswith("embedding.")] == []
-    assert sorted(report["missing"]) == ["head.bias", "head.weight"] and not report["unexpected"]
+    missing = sorted(k for k in report["missing"] if k.startswith("embedding."))
+    fuser = sorted(f"embedding.{k}" for k in det.embedding.state_dict()  # BatchNorm fills a missing step count
+                   if k.startswith("fuser.") and not k.endswith("num_batches_tracked"))
+    # Rendering from the concatenated branches trains no fuser weight, so none is exported (the fine-tune
+    # initialises it, as scratch does); rendering from the fuser's output exports it with the rest.
+    assert missing == (fuser if bev_input == "concat" else [])
+    assert fuser and not report["unexpected"]
     for k, v in model.embedding.state_dict().items():
-        assert torch.equal(det.embedding.state_dict()[k], v), k
+        if f"embedding.{k}" not in missing:
+            assert torch.equal(det.embedding.state_dict()[k], v), k
 
 
 def _overfit(cfg, steps, lr):
@@ -143,8 +154,10 @@ def test_bad_configs_are_explained(tiny_pretrain_cfg):
         _build(tiny_pretrain_cfg, {**cfg, "detector": {"type": "BEVFusion"}})
     with pytest.raises(BuildError, match=r"losses.depth_bev needs render_heads.bev"):
         _build(tiny_pretrain_cfg, {**cfg, "render_heads": {"per": cfg["render_heads"]["per"]}})
-    with pytest.raises(BuildError, match=r"unknown key 'colour'"):
+    with pytest.raises(BuildError, match=r"losses.colour: no built-in target has this name.*target=dict"):
         _build(tiny_pretrain_cfg, {**cfg, "losses": {"colour": cfg["losses"]["color"]}})
+    with pytest.raises(BuildError, match=r"bev_input must be one of"):
+        _build(tiny_pretrain_cfg, {**cfg, "bev_input": "fuser"})
     model = _build(tiny_pretrain_cfg, cfg)
     batch = _batch(tiny_pretrain_cfg)
     del batch["depth_bev_target"]
@@ -168,7 +181,9 @@ def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cf
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     sd = torch.load(out, weights_only=True)["state_dict"]
-    assert sorted(sd) == sorted(f"embedding.{k}" for k in model.embedding.state_dict())
+    # the same keys as the in-process export: the fuser, which no loss reaches here, is left out of both
+    assert sorted(sd) == sorted(model.embedding_state_dict())
+    assert not any(k.startswith("embedding.fuser.") for k in sd) and any(".dtransform." in k for k in sd)
     atomic_torch_save({"state_dict": {"head.weight": torch.zeros(1)}}, tmp_path / "bad.pth")
     r = subprocess.run([sys.executable, str(repo / "data_tools" / "export_embedding.py"), str(tmp_path / "bad.pth"),
                         str(out)], capture_output=True, text=True)
@@ -179,12 +194,18 @@ def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cf
     # colour and D^PER render from the camera frustum e_per: they train the camera branch only
     ("color", ("img_backbone", "img_neck", "view_transform"), ("pts_middle_encoder", "fuser")),
     ("depth_per", ("img_backbone", "img_neck", "view_transform"), ("pts_middle_encoder", "fuser")),
-    # D^BEV renders from the fused BEV: it trains the lidar branch, the fuser and the camera lift's BEV path
-    ("depth_bev", ("pts_middle_encoder", "fuser", "img_backbone"), ()),
+    # D^BEV renders from [e_I^BEV; e_L^BEV] (the paper): it trains both encoders and never the fuser
+    ("depth_bev", ("pts_middle_encoder", "img_backbone", "view_transform"), ("fuser",)),
+    # ... and from the fuser's output (the post-fuser variant): the fuser too
+    ("depth_bev:fused", ("pts_middle_encoder", "fuser", "img_backbone"), ()),
 ])
 def test_each_loss_reaches_the_branches_it_renders_from(tiny_pretrain_cfg, loss, reaches, misses):
     """Which embedding parts each reconstruction loss trains (the ablation's rows differ by exactly this)."""
     cfg = copy.deepcopy(tiny_pretrain_cfg.model)
+    if loss.endswith(":fused"):
+        loss = loss.split(":")[0]
+        cfg["bev_input"] = "fused"
+        cfg["render_heads"]["bev"]["in_channels"] = 64
     cfg["losses"] = {k: (v if k == loss else None) for k, v in cfg["losses"].items()}
     if loss != "depth_bev":
         cfg["render_heads"]["bev"] = None

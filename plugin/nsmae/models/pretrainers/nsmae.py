@@ -24,7 +24,7 @@ from nsmae.errors import ConfigError, DataError
 from nsmae.fileio import atomic_open
 from nsmae.models.embedding import batch_size
 from nsmae.models.renderers.ray_samplers import gather_rays
-from nsmae.models.renderers.targets import make_color_target
+from nsmae.models.renderers.targets import DEFAULT_TARGETS, make_color_target
 from nsmae.models.view_transforms.lss import project_points_to_depth
 from nsmae.registry import MODELS
 from nsmae.structures import Geometry, geometry_context
@@ -32,12 +32,8 @@ from nsmae.typing import Batch, Tensor
 
 logger = logging.getLogger(__name__)
 
-#: Which render head each loss reads, and which rendered output / batch target it compares.
-_LOSS_WIRING = {
-    "color": ("per", "rendered", None),
-    "depth_per": ("per", "depth", "depth_per"),
-    "depth_bev": ("bev", "depth", "depth_bev"),
-}
+#: What the BEV render head reads: the paper's concatenation of the branches' BEV embeddings, or the fuser's output.
+BEV_INPUTS = ("concat", "fused")
 
 
 @MODELS.register_module()
@@ -50,8 +46,15 @@ class NSMAEPretrainer(nn.Module):
         maskers: ``dict(img=ImagePatchMasker cfg, voxel=VoxelMasker / RangeAwareVoxelMasker cfg,
             depth=DepthPointMasker cfg)``; any may be None (no masking of that input).
         render_heads: ``dict(per=PerspectiveRenderHead cfg, bev=BEVRenderHead cfg)``; either may be None.
-        losses: ``dict(color=..., depth_per=..., depth_bev=...)`` of ReconstructionLoss configs; each
-            needs its render head (colour and D^PER: ``per``; D^BEV: ``bev``).
+        losses: ``dict(<name>=ReconstructionLoss cfg, ...)``, one term of eq. 3 each. A cfg's ``target`` is the
+            :class:`~nsmae.models.renderers.targets.RenderTarget` it compares (which head and output, and the
+            target from the unmasked inputs); the names ``color``, ``depth_per``, ``depth_bev``,
+            ``intensity_per`` and ``intensity_bev`` default to the built-in ones, any other name needs
+            ``target=dict(type=...)``. Each target needs its render head. ``modality`` defaults to the name.
+        bev_input: what the BEV render head reads: ``'concat'`` (the paper: ``[e_I^BEV; e_L^BEV]``, the
+            branches' maps concatenated, camera first, so D^BEV trains the encoders and never the fuser) or
+            ``'fused'`` (the fuser's output: D^BEV also trains the fuser). A single-branch embedding reads its
+            one map either way.
         freeze: parameter-name prefixes of ``embedding`` sub-modules to freeze, e.g.
             ``['embedding.pts_middle_encoder']``: their parameters get ``requires_grad = False`` and
             their norm layers stay in eval mode.
@@ -73,6 +76,7 @@ class NSMAEPretrainer(nn.Module):
         freeze: Sequence[str] = (),
         mask_in_eval: bool = False,
         geometry: Geometry | Mapping | None = None,
+        bev_input: str = "concat",
     ):
         super().__init__()
         if not isinstance(detector, Mapping) or "embedding" not in detector:
@@ -95,19 +99,44 @@ class NSMAEPretrainer(nn.Module):
         self.render_heads = nn.ModuleDict({k: MODELS.build(v, context=ctx) for k, v in heads.items() if v})
         if "per" in self.render_heads and not self.embedding.has_camera:
             raise ConfigError("NSMAEPretrainer: a 'per' render head needs a camera branch in the embedding")
+        if bev_input not in BEV_INPUTS:
+            raise ConfigError(f"NSMAEPretrainer.bev_input must be one of {BEV_INPUTS}, got {bev_input!r}")
+        self.bev_input = bev_input
+        vt = getattr(self.embedding, "view_transform", None)
+        self.depth_input = bool(getattr(vt, "depth_input", False))
+        if self.depth_input and "depth" not in self.maskers:
+            # The lidar points are the depth targets: unmasked, the camera branch would be handed its answers.
+            raise ConfigError("NSMAEPretrainer: the view transform is depth-aware (depth_input=True) but maskers has "
+                              "no 'depth' entry: the camera branch would see every lidar point the depth targets "
+                              "are made of; add maskers.depth=dict(type='DepthPointMasker', ratio=0.9)")
+        if "depth" in self.maskers and not self.depth_input:
+            raise ConfigError("NSMAEPretrainer: maskers.depth is set but the embedding's view transform takes no "
+                              "depth input (set view_transform.depth_input=True, or drop the depth masker)")
         losses = dict(losses or {})
+        self.losses, self.targets = nn.ModuleDict(), nn.ModuleDict()
         for name, cfg in losses.items():
-            if name not in _LOSS_WIRING:
-                raise ConfigError(f"NSMAEPretrainer.losses: unknown key {name!r}; accepted: {sorted(_LOSS_WIRING)}")
-            head = _LOSS_WIRING[name][0]
-            if cfg and head not in self.render_heads:
+            if not cfg:
+                continue
+            cfg = dict(cfg)
+            target = cfg.pop("target", None) or DEFAULT_TARGETS.get(name)
+            if target is None:
+                raise ConfigError(f"NSMAEPretrainer.losses.{name}: no built-in target has this name "
+                                  f"({sorted(DEFAULT_TARGETS)}); give target=dict(type=...), a registered "
+                                  f"RenderTarget (ColorTarget, DepthTarget, IntensityTarget or your own)")
+            cfg.setdefault("modality", name)
+            self.targets[name] = MODELS.build(target)
+            if self.targets[name].channel_dim is not None and cfg.get("type") == "ReconstructionLoss":
+                cfg.setdefault("channel_dim", self.targets[name].channel_dim)  # colour, intensity: one ray per pixel
+            head = self.targets[name].head
+            if head not in self.render_heads:
                 raise ConfigError(f"NSMAEPretrainer.losses.{name} needs render_heads.{head}, which is not configured")
-        self.losses = nn.ModuleDict({k: MODELS.build(v) for k, v in losses.items() if v})
+            self.losses[name] = MODELS.build(cfg)
         if not self.losses:
             raise ConfigError("NSMAEPretrainer: no reconstruction loss is configured (losses=dict(color=..., ...))")
         for name, loss in self.losses.items():
             # Stated at start-up, every run: a weight can never be zeroed without anyone seeing it.
-            logger.info("NS-MAE loss %s: p=%s weight=%s", name, getattr(loss, "p", "?"), getattr(loss, "weight", "?"))
+            logger.info("NS-MAE loss %s: p=%s weight=%s target=%s", name, getattr(loss, "p", "?"),
+                        getattr(loss, "weight", "?"), self.targets[name].extra_repr())
         self.mask_in_eval = bool(mask_in_eval)
         self.frozen = self._freeze(list(freeze))
 
@@ -144,8 +173,8 @@ class NSMAEPretrainer(nn.Module):
                                       batch_size=batch_size(batch))
             kwargs.update(voxels=m.voxels, num_points=m.num_points, voxel_coords=m.coords)
             masks["voxel"] = m.mask
-        vt = getattr(self.embedding, "view_transform", None)
-        if apply and "depth" in self.maskers and vt is not None and getattr(vt, "depth_input", False):
+        vt = self.embedding.view_transform
+        if apply and self.depth_input:
             depth = project_points_to_depth(batch["points"], batch["cam_intrinsic"], batch["cam2lidar"],
                                             batch.get("img_aug_matrix"), batch.get("lidar_aug_matrix"),
                                             vt.image_size)
@@ -161,44 +190,41 @@ class NSMAEPretrainer(nn.Module):
         if "per" in self.render_heads:
             out["per"] = self.render_heads["per"](emb["e_per"])
         if "bev" in self.render_heads:
-            out["bev"] = self.render_heads["bev"](emb["bev"])
+            out["bev"] = self.render_heads["bev"](self.bev_embedding(emb))
         return out
 
-    def _targets(self, batch: Batch, out: dict) -> dict[str, tuple[Tensor, Tensor | None]]:
-        targets = {}
-        if "color" in self.losses:
-            size = tuple(out["per"]["rendered"].shape[-2:]) if out["per"]["ray_index"] is None else \
-                self._per_grid(out)
-            targets["color"] = (make_color_target(batch["img"], batch["img_norm_mean"], batch["img_norm_std"],
-                                                  size=size), None)
-        for name in ("depth_per", "depth_bev"):
-            if name in self.losses:
-                key = _LOSS_WIRING[name][2]
-                if f"{key}_target" not in batch:
-                    raise DataError(f"NSMAEPretrainer: the {name} loss needs batch['{key}_target'] and "
-                                    f"['{key}_valid']: add MakeDepthTargets to the pipeline")
-                targets[name] = (batch[f"{key}_target"], batch.get(f"{key}_valid"))
-        return targets
+    def bev_embedding(self, emb: Mapping[str, Tensor]) -> Tensor:
+        """The BEV render head's input: ``[e_I^BEV; e_L^BEV]`` (``bev_input='concat'``) or the fused map."""
+        if self.bev_input == "fused":
+            return emb["bev"]
+        maps = [emb[k] for k in ("e_img_bev", "e_lidar_bev") if k in emb]
+        if not maps:  # a custom embedding that returns only the fused map
+            return emb["bev"]
+        return maps[0] if len(maps) == 1 else torch.cat(maps, dim=1)
 
-    def _per_grid(self, out: dict) -> tuple[int, int]:
-        head = self.render_heads["per"]
-        e = out["embedding"]["e_per"]
-        return int(e.shape[-2]) * head.upsample, int(e.shape[-1]) * head.upsample
+    def _grid(self, head: str, out: dict) -> tuple[int, int]:
+        """The head's full render grid (H, W): its output's, or, with sampled rays, the frustum's x upsample."""
+        if head == "per" and out["per"]["ray_index"] is not None:
+            e = out["embedding"]["e_per"]
+            up = self.render_heads["per"].upsample
+            return int(e.shape[-2]) * up, int(e.shape[-1]) * up
+        return tuple(out[head]["depth"].shape[-2:])
 
     def loss(self, batch: Batch) -> dict[str, Tensor]:
         """The weighted reconstruction terms ``loss_<modality>`` and their raw errors ``<modality>_err``."""
         out = self.render(batch, mask=True)
-        targets = self._targets(batch, out)  # from the batch's unmasked tensors, never from masked copies
         result: dict[str, Tensor] = {}
         for name, loss in self.losses.items():
-            head, pred_key, _ = _LOSS_WIRING[name]
-            pred = out[head][pred_key]
-            target, valid = targets[name]
-            if head == "per" and out["per"]["ray_index"] is not None:
+            spec = self.targets[name]
+            pred = spec.prediction(out[spec.head])
+            # From the batch's unmasked tensors, never from masked copies.
+            target, valid = spec.make(batch, self._grid(spec.head, out))
+            sampled = spec.head == "per" and out["per"]["ray_index"] is not None
+            if sampled:
                 idx = out["per"]["ray_index"]
                 target = gather_rays(target, idx)
                 valid = gather_rays(valid, idx) if valid is not None else None
-            if target.shape[-2:] != pred.shape[-2:] and not (head == "per" and out["per"]["ray_index"] is not None):
+            if target.shape[-2:] != pred.shape[-2:] and not sampled:
                 raise DataError(
                     f"NSMAEPretrainer: the {name} target is {tuple(target.shape)} but the render is "
                     f"{tuple(pred.shape)}; set MakeDepthTargets' downsample (PER) / bev_downsample (BEV) so the "
@@ -214,18 +240,46 @@ class NSMAEPretrainer(nn.Module):
         n = int(next(iter(out["embedding"].values())).shape[0])
         results = [{} for _ in range(n)]
         if "per" in out:
+            colour = out["per"]["rendered"][:, :, :3]  # (B, N, 3, H, W): colour comes first
+            target = make_color_target(batch["img"], batch["img_norm_mean"], batch["img_norm_std"],
+                                       size=tuple(colour.shape[-2:])) if colour.shape[2] == 3 else None
             for i in range(n):
                 results[i]["depth_per"] = out["per"]["depth"][i]
-                results[i]["color_per"] = out["per"]["rendered"][i]
+                results[i]["color_per"] = colour[i]
+                if target is not None:  # what the colour loss trains against (ColorMetric)
+                    results[i]["color_per_target"] = target[i]
         if "bev" in out:
             for i in range(n):
                 results[i]["depth_bev"] = out["bev"]["depth"][i]
+        for name, spec in self.targets.items():  # every other modality under its loss name, e.g. intensity_per
+            if name not in ("color", "depth_per", "depth_bev"):
+                pred = spec.prediction(out[spec.head])
+                for i in range(n):
+                    results[i][name] = pred[i]
         return results
 
     # ------------------------------------------------------------------ export
     def embedding_state_dict(self) -> dict[str, Tensor]:
-        """The embedding weights with the detector's keys (``embedding.<...>``)."""
-        return {f"embedding.{k}": v.detach().cpu() for k, v in self.embedding.state_dict().items()}
+        """The pre-trained embedding weights with the detector's keys (``embedding.<...>``).
+
+        With ``bev_input='concat'`` no loss reaches the fuser, so its (initial) weights are left out: the
+        fine-tune initialises the fuser as a scratch run does (the paper pre-trains the two encoders only).
+        """
+        skip = tuple(self.not_pretrained())
+        return {k: v.detach().cpu() for k, v in
+                ((f"embedding.{k}", v) for k, v in self.embedding.state_dict().items()) if not k.startswith(skip)}
+
+    def not_pretrained(self) -> list[str]:
+        """Key prefixes of embedding parts no reconstruction loss reaches (left out of the export)."""
+        return ["embedding.fuser."] if self.bev_input == "concat" and self.embedding.fuser is not None else []
+
+    def get_extra_state(self) -> dict:
+        # Saved in every checkpoint, so data_tools/export_embedding.py leaves out the same keys as
+        # export_embedding() without the config.
+        return {"not_pretrained": self.not_pretrained()}
+
+    def set_extra_state(self, state) -> None:
+        pass  # derived from the config (bev_input), not from the checkpoint
 
     def export_embedding(self, path) -> None:
         """Write the embedding weights (detector keys) for a fine-tune config's ``load_from``."""

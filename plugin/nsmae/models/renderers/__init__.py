@@ -1,4 +1,4 @@
-"""Render heads (conditional rendering networks), their ray samplers and the colour targets."""
+"""Render heads (conditional rendering networks), their ray samplers and the render targets."""
 
 from nsmae.models.renderers.base import BaseRenderHead
 from nsmae.models.renderers.bev import BEVRenderHead
@@ -10,7 +10,14 @@ from nsmae.models.renderers.ray_samplers import (
     height_bin_samples,
     sample_ray_index,
 )
-from nsmae.models.renderers.targets import make_color_target
+from nsmae.models.renderers.targets import (
+    DEFAULT_TARGETS,
+    ColorTarget,
+    DepthTarget,
+    IntensityTarget,
+    RenderTarget,
+    make_color_target,
+)
 
 __all__ = [
     "BaseRenderHead",
@@ -22,4 +29,9 @@ __all__ = [
     "sample_ray_index",
     "gather_rays",
     "make_color_target",
+    "RenderTarget",
+    "ColorTarget",
+    "DepthTarget",
+    "IntensityTarget",
+    "DEFAULT_TARGETS",
 ]

@@ -1,4 +1,8 @@
-"""Colour reconstruction targets: the UNMASKED image, de-normalised and resized to the render resolution.
+"""Reconstruction targets: the registered render targets, and the colour target's UNMASKED image.
+
+A :class:`RenderTarget` says which render head's output one term of eq. 3 compares and makes that term's
+target from the unmasked batch; :class:`ColorTarget`, :class:`DepthTarget` (D^PER, D^BEV) and
+:class:`IntensityTarget` are the built-in ones.
 
 Depth targets are made by the data pipeline (``MakeDepthTargets``); the colour
 target is made here from the batch's ``img`` (normalised, before masking) and
@@ -9,11 +13,16 @@ place) can reach it.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
-__all__ = ["make_color_target"]
+from nsmae.errors import ConfigError, DataError
+from nsmae.registry import MODELS
+
+__all__ = ["make_color_target", "RenderTarget", "ColorTarget", "DepthTarget", "IntensityTarget", "DEFAULT_TARGETS"]
 
 
 def _per_image_stat(x, batch: int, name: str, ref: Tensor) -> Tensor:
@@ -67,3 +76,122 @@ def make_color_target(
             flat = F.interpolate(flat, size=(out_h, out_w), mode="bilinear", align_corners=False, antialias=True)
         colour = flat.view(batch, cams, 3, out_h, out_w)
     return colour.clamp_(0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- render targets
+
+
+class RenderTarget(nn.Module):
+    """What one reconstruction term compares: a render head's output against a target from UNMASKED inputs.
+
+    docs/method.md, "Reconstruction losses": eq. 3 sums one term per modality and view. A target names the
+    render head (``'per'`` or ``'bev'``), the key of that head's output dict (``'depth'``, ``'rendered'``) and,
+    for a multi-channel output, the channel slice ``channels=(start, stop)`` on its channel dim (colour and
+    intensity share the perspective head's ``rendered`` channels). :meth:`make` returns ``(target, valid)`` at
+    the head's full render grid; the pre-trainer gathers sampled rays from both. A user's own modality is a
+    subclass registered in ``MODELS`` from their own file (``custom_imports``), used as
+    ``losses=dict(name=dict(type='ReconstructionLoss', ..., target=dict(type='MyTarget', ...)))``.
+
+    Args:
+        head: ``'per'`` or ``'bev'``.
+        output: the head output key compared.
+        channels: ``(start, stop)`` of the output's channel dim, or None (the whole output).
+    """
+
+    #: the channel dim of the compared output (per: (B, N, C, H, W) -> 2; bev: (B, C, Y, X) -> 1), or None.
+    channel_dim: int | None = None
+
+    def __init__(self, head: str, output: str, channels: Sequence[int] | None = None):
+        super().__init__()
+        name = type(self).__name__
+        if head not in ("per", "bev"):
+            raise ConfigError(f"{name}: head must be 'per' or 'bev', got {head!r}")
+        if channels is not None:
+            if len(channels) != 2 or not 0 <= int(channels[0]) < int(channels[1]):
+                raise ConfigError(f"{name}: channels must be (start, stop) with 0 <= start < stop, got {channels!r}")
+            channels = (int(channels[0]), int(channels[1]))
+        self.head, self.output, self.channels = head, str(output), channels
+
+    def prediction(self, rendered: Mapping[str, Tensor]) -> Tensor:
+        """The compared slice of the head's outputs ``rendered`` (that head's dict)."""
+        name = type(self).__name__
+        if self.output not in rendered:
+            raise ConfigError(f"{name}: the {self.head!r} render head returns no {self.output!r} (it returns "
+                              f"{sorted(rendered)}); give that head out_channels for a rendered modality")
+        pred = rendered[self.output]
+        if self.channels is None:
+            return pred
+        dim = self.channel_dim
+        start, stop = self.channels
+        if dim is None or pred.dim() <= dim or pred.shape[dim] < stop:
+            raise ConfigError(f"{name}: channels {self.channels} of the {self.head!r} head's {self.output!r} "
+                              f"{tuple(pred.shape)}: the head renders too few channels (set its out_channels)")
+        return pred.narrow(dim, start, stop - start)
+
+    def make(self, batch: Mapping, grid: tuple[int, int]) -> tuple[Tensor, Tensor | None]:
+        """``(target, valid)`` on the head's full render grid ``grid`` (H, W) from the batch's unmasked inputs."""
+        raise NotImplementedError
+
+    def extra_repr(self) -> str:
+        return f"head={self.head!r}, output={self.output!r}, channels={self.channels}"
+
+
+def _batch_target(owner: str, batch: Mapping, key: str, step: str) -> tuple[Tensor, Tensor | None]:
+    if f"{key}_target" not in batch:
+        raise DataError(f"{owner}: needs batch['{key}_target'] and ['{key}_valid']: add {step} to the pipeline")
+    return batch[f"{key}_target"], batch.get(f"{key}_valid")
+
+
+@MODELS.register_module()
+class ColorTarget(RenderTarget):
+    """RGB of the unmasked image (``make_color_target``) against the perspective head's ``rendered[0:3]``."""
+
+    channel_dim = 2
+
+    def __init__(self, channels: Sequence[int] = (0, 3)):
+        super().__init__("per", "rendered", channels)
+
+    def make(self, batch, grid):
+        return make_color_target(batch["img"], batch["img_norm_mean"], batch["img_norm_std"], size=grid), None
+
+
+@MODELS.register_module()
+class DepthTarget(RenderTarget):
+    """Lidar depth (``MakeDepthTargets``) against a head's rendered ``depth``: D^PER (``view='per'``) or D^BEV."""
+
+    def __init__(self, view: str):
+        super().__init__(view, "depth")
+
+    def make(self, batch, grid):
+        return _batch_target(type(self).__name__, batch, f"depth_{self.head}", "MakeDepthTargets")
+
+
+@MODELS.register_module()
+class IntensityTarget(RenderTarget):
+    """Lidar intensity along the same rays as the depth targets (``MakeDepthTargets(intensity=True)``).
+
+    Perspective: the intensity of the nearest point in each target cell (the point that gives D^PER), against
+    channel ``channel`` of the perspective head's ``rendered`` (after colour: ``out_channels=4``, channel 3).
+    BEV: the intensity of the highest point of each column (the point that gives D^BEV), against channel
+    ``channel`` of the BEV head's ``rendered`` (``out_channels=1``, channel 0). Valid where the depth is.
+    """
+
+    def __init__(self, view: str, channel: int | None = None):
+        channel = (3 if view == "per" else 0) if channel is None else int(channel)
+        super().__init__(view, "rendered", (channel, channel + 1))
+        self.channel_dim = 2 if view == "per" else 1
+
+    def make(self, batch, grid):
+        target, valid = _batch_target(type(self).__name__, batch, f"intensity_{self.head}",
+                                      "MakeDepthTargets(intensity=True)")
+        return target.unsqueeze(self.channel_dim), valid
+
+
+#: The targets of the paper's three terms, by their loss names (``losses=dict(color=..., depth_per=...)``).
+DEFAULT_TARGETS = {
+    "color": dict(type="ColorTarget"),
+    "depth_per": dict(type="DepthTarget", view="per"),
+    "depth_bev": dict(type="DepthTarget", view="bev"),
+    "intensity_per": dict(type="IntensityTarget", view="per"),
+    "intensity_bev": dict(type="IntensityTarget", view="bev"),
+}
