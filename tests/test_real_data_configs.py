@@ -159,8 +159,9 @@ def test_collate_keeps_kitti_gt_per_sample(kitti_cfg):
 
 
 def test_vff_second_nsmae_pretrain_steps_on_kitti(kitti_cfg):
-    """The VFF-SECOND NS-MAE pre-train config: masked image + voxels -> VoxelImageFusion -> BEV depth render,
-    one step at full KITTI size with a finite, non-zero BEV depth loss and gradients into the image backbone."""
+    """The VFF-SECOND NS-MAE pre-train config: masked image + voxels -> VoxelImageFusion -> BEV depth render, and
+    the image features -> the FPN-like perspective render (colour, depth); one step at full KITTI size with finite,
+    non-zero losses, the perspective depth reaching the image backbone only and BEV depth reaching it too."""
     cfg = Config.fromfile(str(REPO / "configs" / "nsmae" / "nsmae_vff-second_pretrain_kitti.py"))
     for split in ("train_dataloader", "val_dataloader"):
         cfg.merge_from_dict({f"{split}.dataset": kitti_cfg[split]["dataset"].to_dict()
@@ -170,7 +171,16 @@ def test_vff_second_nsmae_pretrain_steps_on_kitti(kitti_cfg):
     ds = build_dataset(cfg, "train")
     batch = FUNCTIONS.get(cfg.train_dataloader.collate_fn["type"])([ds[1]])
     out = model.loss(batch)
-    assert set(k for k in out if k.startswith("loss")) == {"loss_depth_bev"}
-    assert torch.isfinite(out["loss_depth_bev"]) and out["loss_depth_bev"] > 0
+    # appendix B: colour and perspective depth from the FPN-like head on the C3 map, BEV depth from the BEV map
+    assert set(k for k in out if k.startswith("loss")) == {"loss_color", "loss_depth_per", "loss_depth_bev"}
+    for k in ("color", "depth_per", "depth_bev"):
+        assert torch.isfinite(out[f"loss_{k}"]) and out[f"loss_{k}"] > 0, k
+    assert batch["depth_per_valid"].sum() > 1000  # real lidar points on the 46 x 154 render grid
+    rendered = model.render(batch)["per"]
+    assert rendered["depth"].shape == (1, 1, 46, 154) and rendered["rendered"].shape == (1, 1, 3, 46, 154)
+    model.zero_grad()
+    out["loss_depth_per"].backward(retain_graph=True)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.embedding.img_backbone.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.embedding.pts_middle_encoder.parameters())
     out["loss_depth_bev"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.embedding.img_backbone.parameters())

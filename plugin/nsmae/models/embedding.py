@@ -54,6 +54,7 @@ class EmbeddingNetwork(nn.Module):
     arguments override them (the pre-trainer passes the MASKED inputs that way and never edits
     the batch). Returns a dict:
 
+    - ``img_feats``: the camera encoder's (and neck's) feature maps, a list of (B*N, C_l, H_l, W_l);
     - ``e_per`` (B, N, C, D, H', W'): the camera frustum embedding e_I^PER;
     - ``depth_probs`` (B, N, D, H', W'): the LSS depth distribution;
     - ``e_img_bev`` (B, C_I, Y, X): e_I^BEV;
@@ -138,6 +139,7 @@ class EmbeddingNetwork(nn.Module):
             if self.img_neck is not None:
                 feats = self.img_neck(feats)
             img_feats = feats
+            out["img_feats"] = list(feats)  # (B*N, C_l, H_l, W_l) per level (the FPN perspective render head)
         if self.has_camera and self.view_transform is not None:
             vt = self.view_transform(
                 img_feats,

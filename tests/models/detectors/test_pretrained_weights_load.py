@@ -20,6 +20,7 @@ PAIRS = [  # (pre-train config, fine-tune config)
     ("configs/nsmae/nsmae_bevfusion-tiny_pretrain_synthetic.py", "configs/bevfusion/bevfusion-tiny_synthetic.py"),
     ("configs/nsmae/nsmae_centerpoint-tiny_pretrain_synthetic.py", "configs/centerpoint/centerpoint-tiny_synthetic.py"),
     ("configs/nsmae/nsmae_bevdet-tiny_pretrain_synthetic.py", "configs/bevdet/bevdet-tiny_synthetic.py"),
+    ("configs/nsmae/nsmae_vff-tiny_pretrain_synthetic.py", "configs/vff/vff-tiny_synthetic.py"),
 ]
 
 

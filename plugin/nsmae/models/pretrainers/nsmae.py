@@ -188,7 +188,11 @@ class NSMAEPretrainer(nn.Module):
         emb = self.embedding(batch, **kwargs)
         out = {"embedding": emb, "masks": masks, "masked_img": kwargs.get("img")}
         if "per" in self.render_heads:
-            out["per"] = self.render_heads["per"](emb["e_per"])
+            head = self.render_heads["per"]
+            if getattr(head, "reads", "e_per") == "img_feats":  # FPNPerspectiveRenderHead (VFF: no frustum)
+                out["per"] = head(emb["img_feats"], cams=int(batch["img"].shape[1]))
+            else:
+                out["per"] = head(emb["e_per"])
         if "bev" in self.render_heads:
             out["bev"] = self.render_heads["bev"](self.bev_embedding(emb))
         return out
@@ -237,7 +241,7 @@ class NSMAEPretrainer(nn.Module):
     def predict(self, batch: Batch) -> list[dict]:
         """Per sample: rendered colour / depths (for DepthMetric and the visualiser)."""
         out = self.render(batch, mask=self.mask_in_eval)
-        n = int(next(iter(out["embedding"].values())).shape[0])
+        n = batch_size(batch)
         results = [{} for _ in range(n)]
         if "per" in out:
             colour = out["per"]["rendered"][:, :, :3]  # (B, N, 3, H, W): colour comes first

@@ -2,6 +2,7 @@
 
 from nsmae.models.renderers.base import BaseRenderHead
 from nsmae.models.renderers.bev import BEVRenderHead
+from nsmae.models.renderers.fpn_perspective import FPNPerspectiveRenderHead
 from nsmae.models.renderers.perspective import PerspectiveRenderHead
 from nsmae.models.renderers.ray_samplers import (
     RaySamples,
@@ -22,6 +23,7 @@ from nsmae.models.renderers.targets import (
 __all__ = [
     "BaseRenderHead",
     "PerspectiveRenderHead",
+    "FPNPerspectiveRenderHead",
     "BEVRenderHead",
     "RaySamples",
     "depth_bin_samples",
