@@ -4,7 +4,9 @@
     python data_tools/export_embedding.py work_dirs/<pretrain>/latest.pth embedding.pth
 
 The output holds only the pre-trained ``embedding.*`` weights, under the detector's own
-keys, so a fine-tune config loads it with ``load_from = 'embedding.pth'``. Parts the
+keys, so a fine-tune config loads it with ``load_from = 'embedding.pth'``. Its meta carries the
+checkpoint's ``inputs`` (what the weights read: modalities, geometry, lidar frame and features, image
+size and normalisation) and config; the fine-tune refuses an export whose inputs differ from its own. Parts the
 checkpoint records as not pre-trained (``NSMAEPretrainer.not_pretrained``: the fuser
 when BEV depth is rendered from the concatenated branch maps, as the paper) are left
 out, and the fine-tune initialises them as a scratch run does.
@@ -32,8 +34,11 @@ def export_embedding(ckpt_path: str, out_path: str) -> int:
                          f"checkpoint? Its keys start with {sorted({k.split('.')[0] for k in state})[:8]}")
     meta = dict(ckpt.get("meta") or {})
     with atomic_open(out_path, "wb") as f:
+        # What the weights read (modalities, geometry, lidar frame and features, image size and normalisation):
+        # a fine-tune's load_from is checked against it. And the config they came from.
         torch.save({"state_dict": emb, "meta": {"source": str(ckpt_path), "epoch": meta.get("epoch"),
-                                                "iter": meta.get("iter")}}, f)
+                                                "iter": meta.get("iter"), "inputs": meta.get("inputs"),
+                                                "config": meta.get("config")}}, f)
     return len(emb)
 
 

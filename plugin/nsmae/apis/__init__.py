@@ -4,6 +4,7 @@ The runner builds with the same functions, so a model built here is the model a 
 """
 
 from nsmae.apis.builders import build_dataset, build_metrics, build_model, check_classes, config_context
+from nsmae.apis.metadata import compare_inputs, input_metadata
 from nsmae.apis.inference import (
     collect_render,
     load_config,
@@ -13,5 +14,6 @@ from nsmae.apis.inference import (
     visualize_render,
 )
 
-__all__ = ["config_context", "build_model", "build_dataset", "build_metrics", "check_classes"]
+__all__ = ["config_context", "build_model", "build_dataset", "build_metrics", "check_classes", "input_metadata",
+           "compare_inputs"]
 __all__ += ["load_config", "load_model", "load_pretrainer", "load_sample_batch", "collect_render", "visualize_render"]

@@ -227,7 +227,7 @@ def collect_render(
         rec["img_mask"] = to_numpy(img_mask[sample], bool) if img_mask is not None else None
         rec["ray_masked"] = _f32(_footprint(img_mask[sample], grid)) if img_mask is not None else \
             np.zeros((img.shape[1], *grid), np.float32)
-        rec["color_pred"] = _f32(per["rendered"][sample].permute(0, 2, 3, 1))  # (N, H', W', 3)
+        rec["color_pred"] = _f32(per["rendered"][sample, :, :3].permute(0, 2, 3, 1))  # (N, H', W', 3): RGB first
         rec["color_target"] = _f32(make_color_target(img, mean, std, size=grid)[sample].permute(0, 2, 3, 1))
         rec["depth_pred"] = _f32(per["depth"][sample])
         rec["acc"] = _f32(per["acc"][sample])

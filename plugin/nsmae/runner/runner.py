@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from nsmae import register_all_modules
 from nsmae.apis.builders import build_metrics, build_model, check_classes, config_context
+from nsmae.apis.metadata import compare_inputs, input_metadata
 from nsmae.config import Config
 from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
 from nsmae.fileio import atomic_write_json, json_safe
@@ -178,6 +179,22 @@ class Runner:
             raise ConfigError("amp.dtype='float16' needs CUDA; use 'bfloat16' on the CPU")
         self.amp_dtype = getattr(torch, dtype_name)
 
+    def _check_load_inputs(self, path) -> None:
+        """Refuse ``load_from`` weights trained on inputs this config does not give (see nsmae.apis.metadata)."""
+        meta = load_checkpoint_file(path).get("meta") or {}
+        trained = meta.get("inputs")
+        if not isinstance(trained, Mapping):
+            self.logger.info(f"load_from {path}: it records no input metadata (an older or third-party file); "
+                             f"its inputs cannot be checked against this config's")
+            return
+        diffs = compare_inputs(trained, input_metadata(self.cfg))
+        if diffs:
+            raise CheckpointError(
+                f"load_from {path}: its weights were trained on other inputs than this config gives ("
+                f"export vs config): {'; '.join(diffs)}. Fix the config (or the export), or set "
+                f"load_cfg = dict(check_inputs=False) to load it anyway"
+            )
+
     def _train_setup(self) -> None:
         cfg = self.cfg
         train_cfg = dict(cfg.get("train_cfg") or {})
@@ -233,6 +250,12 @@ class Runner:
         load_from = cfg.get("load_from")
         if load_from:
             lc = dict(cfg.get("load_cfg") or {})
+            unknown = set(lc) - {"prefix_map", "strict", "check_inputs"}
+            if unknown:
+                raise ConfigError(f"load_cfg: unknown keys {sorted(unknown)}; accepted: prefix_map, strict, "
+                                  f"check_inputs")
+            if lc.get("check_inputs", True):
+                self._check_load_inputs(load_from)
             load_weights(self.model, load_from, prefix_map=lc.get("prefix_map"), strict=bool(lc.get("strict", False)),
                          logger=self.logger)
         if self.world_size > 1:
@@ -292,6 +315,7 @@ class Runner:
                 "best": dict(self.best),
                 "early_stop": dict(self.early_stop_state),
                 "config": self.cfg.pretty_text,
+                "inputs": input_metadata(self.cfg),  # what the weights read (exports carry it; load_from checks it)
                 "time": time.strftime("%Y-%m-%d %H:%M:%S"),
             },
             "state_dict": self.model.state_dict(),

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from nsmae import register_all_modules
-from nsmae.apis import build_model, config_context
+from nsmae.apis import build_model, config_context, input_metadata
 from nsmae.errors import BuildError, ConfigError, DataError
 from nsmae.registry import DATASETS, FUNCTIONS, MODELS
 from nsmae.runner.checkpoint import load_weights
@@ -175,12 +175,16 @@ def test_export_tool_keeps_exactly_the_embedding_keys(tmp_path, tiny_pretrain_cf
     repo = __import__("pathlib").Path(__file__).resolve().parents[3]
     model = build_model(tiny_pretrain_cfg)
     ckpt = tmp_path / "latest.pth"
-    atomic_torch_save({"state_dict": model.state_dict(), "meta": {"epoch": 3, "iter": 30}}, ckpt)
+    inputs = input_metadata(tiny_pretrain_cfg)
+    atomic_torch_save({"state_dict": model.state_dict(), "meta": {"epoch": 3, "iter": 30, "inputs": inputs,
+                                                                  "config": "# the config text"}}, ckpt)
     out = tmp_path / "emb.pth"
     r = subprocess.run([sys.executable, str(repo / "data_tools" / "export_embedding.py"), str(ckpt), str(out)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    sd = torch.load(out, weights_only=True)["state_dict"]
+    exported = torch.load(out, weights_only=True)
+    sd = exported["state_dict"]
+    assert exported["meta"]["inputs"] == inputs and exported["meta"]["config"] == "# the config text"
     # the same keys as the in-process export: the fuser, which no loss reaches here, is left out of both
     assert sorted(sd) == sorted(model.embedding_state_dict())
     assert not any(k.startswith("embedding.fuser.") for k in sd) and any(".dtransform." in k for k in sd)

@@ -285,8 +285,12 @@ class NSMAEPretrainer(nn.Module):
     def set_extra_state(self, state) -> None:
         pass  # derived from the config (bev_input), not from the checkpoint
 
-    def export_embedding(self, path) -> None:
-        """Write the embedding weights (detector keys) for a fine-tune config's ``load_from``."""
+    def export_embedding(self, path, inputs: Mapping | None = None) -> None:
+        """Write the embedding weights (detector keys) for a fine-tune config's ``load_from``.
+
+        ``inputs``: what the weights read (``nsmae.apis.input_metadata(cfg)``); a fine-tune checks it.
+        """
         with atomic_open(path, "wb") as f:
             torch.save({"state_dict": self.embedding_state_dict(),
-                        "meta": {"source": "NSMAEPretrainer", "detector": str(self.detector_type)}}, f)
+                        "meta": {"source": "NSMAEPretrainer", "detector": str(self.detector_type),
+                                 "inputs": None if inputs is None else dict(inputs)}}, f)
