@@ -18,7 +18,8 @@ PAIRS = [  # (pre-train config, the fine-tune config its export loads into)
     ("nsmae/nsmae_centerpoint-tiny_pretrain_synthetic.py", "centerpoint/centerpoint-tiny_nsmae_synthetic.py"),
     ("nsmae/nsmae_bevdet-tiny_pretrain_synthetic.py", "bevdet/bevdet-tiny_synthetic.py"),
     ("nsmae/nsmae_vff-tiny_pretrain_synthetic.py", "vff/vff-tiny_synthetic.py"),
-    ("nsmae/nsmae_bevfusion-swint_pretrain_nuscenes.py", "bevfusion/bevfusion-swint_nsmae_9sweeps-256x704_20e_nuscenes.py"),
+    ("nsmae/nsmae_bevfusion-swint_pretrain_nuscenes.py",
+     "bevfusion/bevfusion-swint_nsmae_9sweeps-256x704_20e_nuscenes.py"),
     ("nsmae/nsmae_vff-second_pretrain_kitti.py", "vff/vff-second_nsmae_kitti.py"),
 ]
 

@@ -4,7 +4,6 @@ The runner builds with the same functions, so a model built here is the model a 
 """
 
 from nsmae.apis.builders import build_dataset, build_metrics, build_model, check_classes, config_context
-from nsmae.apis.metadata import compare_inputs, input_metadata
 from nsmae.apis.inference import (
     collect_render,
     load_config,
@@ -13,6 +12,7 @@ from nsmae.apis.inference import (
     load_sample_batch,
     visualize_render,
 )
+from nsmae.apis.metadata import compare_inputs, input_metadata
 
 __all__ = ["config_context", "build_model", "build_dataset", "build_metrics", "check_classes", "input_metadata",
            "compare_inputs"]
