@@ -528,6 +528,16 @@ def _coerce(old: Any, new: Any, where: str, allow_new: bool) -> Any:
     )
 
 
+#: Keys the runner documents as optional (nsmae.runner): an override may add them without --allow-new-keys, since
+#: they are not typos (``--cfg-options train_cfg.max_iters=50`` for a short run, ``load_cfg.check_inputs=False``).
+OPTIONAL_KEYS = {
+    "": {"load_cfg", "load_from", "resume_from", "early_stopping"},
+    "train_cfg": {"by_epoch", "max_epochs", "max_iters", "val_interval", "val_begin"},
+    "load_cfg": {"prefix_map", "strict", "check_inputs"},
+    "checkpoint": {"interval", "by_epoch", "max_keep_ckpts", "save_best", "rule", "save_last"},
+}
+
+
 def _override(node: Any, parts: list[str], value: Any, full_key: str, where: str, allow_new: bool) -> Any:
     """Set ``value`` at ``parts`` below ``node`` (at config path ``where``); return the updated node.
 
@@ -538,9 +548,10 @@ def _override(node: Any, parts: list[str], value: Any, full_key: str, where: str
     if isinstance(node, dict):
         here = _child_path(where, part)
         if part not in node:
-            if not allow_new:
+            optional = part in OPTIONAL_KEYS.get(where, ()) and (not rest or here in OPTIONAL_KEYS)
+            if not (allow_new or optional):
                 raise _unknown_key(full_key, where, part, node)
-            node[part] = _override(ConfigDict(), rest, value, full_key, here, allow_new) if rest else (
+            node[part] = _override(ConfigDict(), rest, value, full_key, here, allow_new or optional) if rest else (
                 value.parsed if isinstance(value, CliValue) else value
             )
             return node

@@ -198,17 +198,29 @@ class Runner:
     def _train_setup(self) -> None:
         cfg = self.cfg
         train_cfg = dict(cfg.get("train_cfg") or {})
-        self.by_epoch = bool(train_cfg.pop("by_epoch", True))
+        # by_epoch=True: max_epochs epochs; intervals count epochs. A max_iters beside it caps the run at that
+        # many iterations (`--cfg-options train_cfg.max_iters=N`: a short run with the config's own schedule,
+        # compressed into N iterations, validated at its end). by_epoch=False: max_iters iterations; intervals
+        # count iterations. Without by_epoch, max_iters alone means an iteration-based run.
+        max_epochs, max_iters = train_cfg.pop("max_epochs", None), train_cfg.pop("max_iters", None)
+        by_epoch = train_cfg.pop("by_epoch", None)
+        self.by_epoch = bool(max_iters is None if by_epoch is None else by_epoch)
+        if max_iters is not None and int(max_iters) < 1:
+            raise ConfigError(f"train_cfg.max_iters must be >= 1, got {max_iters!r}")
         if self.by_epoch:
-            if "max_epochs" not in train_cfg:
-                raise ConfigError("train_cfg needs max_epochs (or by_epoch=False with max_iters)")
-            self.max_epochs = int(train_cfg.pop("max_epochs"))
-            self.max_iters = None
+            if max_epochs is None:
+                raise ConfigError("train_cfg with by_epoch=True needs max_epochs (add max_iters to cap the run at "
+                                  "that many iterations)")
+            self.max_epochs = int(max_epochs)
         else:
-            if "max_iters" not in train_cfg:
+            if max_iters is None:
                 raise ConfigError("train_cfg with by_epoch=False needs max_iters")
-            self.max_iters = int(train_cfg.pop("max_iters"))
+            if max_epochs is not None:
+                raise ConfigError(f"train_cfg: by_epoch=False counts iterations (max_iters={max_iters}), so "
+                                  f"max_epochs={max_epochs} would be ignored; remove it, or set by_epoch=True to "
+                                  f"keep epochs and cap them with max_iters")
             self.max_epochs = None
+        self.max_iters = None if max_iters is None else int(max_iters)
         self.val_interval = int(train_cfg.pop("val_interval", 1))
         self.val_begin = int(train_cfg.pop("val_begin", 1))
         if train_cfg:
@@ -284,6 +296,11 @@ class Runner:
         self._check_classes(self.train_loader, self.val_loader, self.evaluators)
         self.bpe = batches_per_epoch(self.train_loader)
         self.total_iters = self.max_iters if not self.by_epoch else self.max_epochs * self.bpe
+        if self.by_epoch and self.max_iters is not None and self.max_iters < self.total_iters:
+            self.logger.info(f"train_cfg.max_iters={self.max_iters} caps the {self.max_epochs} epochs of "
+                             f"{self.bpe} iterations: the schedule runs over {self.max_iters} iterations")
+        if self.max_iters is not None:
+            self.total_iters = min(self.total_iters, self.max_iters)
 
         self.optimizer = build_optimizer(self.model, ow)
         self.scheduler = build_scheduler(self.optimizer, cfg.get("param_scheduler"), self._count_optimizer_steps())
@@ -463,6 +480,9 @@ class Runner:
                 metrics = self._validate_and_track()
             if self.ckpt_by_epoch and (self.epoch % self.ckpt_interval == 0 or self._done() or self.should_stop):
                 self.save_checkpoint(f"epoch_{self.epoch}.pth")
+        if (self.by_epoch and self._done() and not epoch_finished and self.val_loader is not None
+                and self.epoch + 1 >= self.val_begin):
+            metrics = self._validate_and_track()  # a run capped by max_iters mid-epoch is validated at its end
         if (self._done() or self.should_stop) and self.save_last and not (epoch_finished and self.ckpt_by_epoch):
             name = f"iter_{self.iter}.pth"
             if not (self.work_dir / name).exists():
@@ -492,6 +512,7 @@ class Runner:
                 self.scaler.unscale_(self.optimizer)
                 norm = nn.utils.clip_grad_norm_(self.model.parameters(), **self.clip_grad)
                 log_vars["grad_norm"] = float(norm)
+            self._step_lr = self.optimizer.param_groups[0]["lr"]  # the lr this step uses (logged as lr)
             self.scaler.step(self.optimizer)
             self.scaler.update()
             self.optimizer.zero_grad(set_to_none=True)
@@ -556,7 +577,9 @@ class Runner:
         n = max(1, len(next(iter(window.values()))) if window else 1)
         means = {k: float(np.mean(v)) for k, v in window.items()}
         means = dist.all_reduce_mean(means, self.device)
-        lr = self.optimizer.param_groups[0]["lr"]
+        # The lr the window's last optimiser step used (the scheduler has already moved on to the next one's).
+        lr = getattr(self, "_step_lr", None)
+        lr = self.optimizer.param_groups[0]["lr"] if lr is None else lr
         dt = (time.perf_counter() - t0) / n
         eta = dt * (self.total_iters - self.iter)
         self.logger.scalars("train", self.iter, {"lr": lr, "time": dt, **means}, epoch=self.epoch + 1,
