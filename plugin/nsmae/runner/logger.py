@@ -58,16 +58,11 @@ class RunLogger:
             work_dir = Path(work_dir)
             self.log_file = work_dir / f"{stamp}.log"
             self.json_file = work_dir / f"{stamp}.log.json"
-            fh = logging.FileHandler(self.log_file)
+            fh = logging.FileHandler(self.log_file, delay=True)  # created by the first line: no empty logs
             fh.setFormatter(fmt)
             self.logger.addHandler(fh)
-            self._json = open(self.json_file, "a", buffering=1)
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self._tb = SummaryWriter(str(work_dir / "tf_logs"))
-            except Exception:  # tensorboard is optional
-                self._tb = None
+            self._json_pending = True  # opened by the first scalars() call, for the same reason
+            self._tb_dir = work_dir / "tf_logs"
 
     def info(self, msg: str) -> None:
         self.logger.info(msg)
@@ -79,6 +74,15 @@ class RunLogger:
         """One JSON line (and TensorBoard points) for ``values`` at global ``step``."""
         if not self.main:
             return
+        if getattr(self, "_json_pending", False):
+            self._json_pending = False
+            self._json = open(self.json_file, "a", buffering=1)
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self._tb = SummaryWriter(str(self._tb_dir))
+            except Exception:  # tensorboard is optional
+                self._tb = None
         if self._json is not None:
             rec = {"mode": mode, **context, "step": step, **{k: _json_safe(v) for k, v in values.items()}}
             self._json.write(json.dumps(rec) + "\n")
@@ -88,6 +92,7 @@ class RunLogger:
                     self._tb.add_scalar(f"{mode}/{k}", v, step)
 
     def close(self) -> None:
+        self._json_pending = False
         for h in list(self.logger.handlers):
             h.close()
             self.logger.removeHandler(h)

@@ -12,6 +12,7 @@ import math
 import os
 import random
 import re
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -82,6 +83,11 @@ def seed_everything(seed: int, deterministic: bool = False) -> None:
         torch.use_deterministic_algorithms(True)
         torch.backends.cudnn.deterministic = True
         torch.backends.cudnn.benchmark = False
+
+
+def _no_bar() -> bool:
+    """Progress bars on the main rank in a terminal only: redirected output gets the plain log lines."""
+    return not dist.is_main_process() or not (hasattr(sys.stderr, "isatty") and sys.stderr.isatty())
 
 
 def _sample_ids(batch: Mapping) -> list:
@@ -440,7 +446,7 @@ class Runner:
         self.loader_gen.manual_seed(self.seed * 1_000_003 + self.epoch)
         n_this_epoch = self.bpe if not self.max_iters else min(self.bpe, self.max_iters - self.iter + self.inner_iter)
         self.call_hook("before_train_epoch")
-        bar = tqdm(total=n_this_epoch, initial=self.inner_iter, disable=not dist.is_main_process(),
+        bar = tqdm(total=n_this_epoch, initial=self.inner_iter, disable=_no_bar(),
                    desc=f"epoch {self.epoch + 1}" + (f"/{self.max_epochs}" if self.max_epochs else ""),
                    dynamic_ncols=True, leave=False)
         t0 = time.perf_counter()
@@ -604,7 +610,7 @@ class Runner:
             m.reset()
         predictions: list = []
         autocast = torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_enabled)
-        for batch in tqdm(loader, desc="eval", disable=not dist.is_main_process(), dynamic_ncols=True, leave=False):
+        for batch in tqdm(loader, desc="eval", disable=_no_bar(), dynamic_ncols=True, leave=False):
             batch = to_device(batch, self.device)
             with autocast:
                 preds = self.model.predict(batch)
@@ -635,13 +641,30 @@ class Runner:
         self.call_hook("before_val")
         metrics, _ = self.evaluate(self.val_loader, self.evaluators)
         self.logger.scalars("val", self.iter, metrics, epoch=self.epoch)
-        self.logger.info("val " + "  ".join(f"{k}: {v:.4f}" if isinstance(v, float) else f"{k}: {v}"
-                                            for k, v in metrics.items()))
+        self.logger.info(self._val_summary(metrics))
         self.call_hook("after_val", metrics)
         if metrics:
             self._track_best(metrics)
             self._track_early_stop(metrics)
         return metrics
+
+    #: the headline metrics of the one-line validation summary (the rest are in the JSON log)
+    HEADLINE = ("mAP", "NDS", "mIoU", "per/RMSE", "per/AbsRel", "bev/RMSE", "per/PSNR", "Car_3D_moderate",
+                "loss", "r2")
+
+    def _val_summary(self, metrics: Mapping[str, Any]) -> str:
+        """``val epoch E: mAP 0.3120  NDS 0.3290 ... (+K more in <json>)``: headline metrics only."""
+        picks = [k for k in (self.save_best, (self.early_stopping or {}).get("monitor")) if k in metrics]
+        picks += [k for k in self.HEADLINE if k in metrics and k not in picks]
+        if not picks:
+            picks = list(metrics)[:6]
+        rest = len(metrics) - len(picks)
+        where = f"epoch {self.epoch}" if self.by_epoch else f"iter {self.iter}"
+        body = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in
+                         ((k, metrics[k]) for k in picks))
+        more = f"  (+{rest} more in {self.logger.json_file.name})" if rest and hasattr(self.logger, "json_file") \
+            else ""
+        return f"val {where}: {body}{more}"
 
     @staticmethod
     def _rule_for(name: str, rule: str | None) -> str:
