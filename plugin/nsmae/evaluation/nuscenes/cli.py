@@ -2,7 +2,8 @@
 
     python -m nsmae.evaluation.nuscenes --gt gt.json --pred pred.json [--out metrics.json] [--config cfg.json]
 
-prints :func:`~nsmae.evaluation.nuscenes.format.format_table` and writes the metrics JSON (NaN as null); bad
+``data_tools/nuscenes_gt.py`` writes the ground truth from an info file. Prints
+:func:`~nsmae.evaluation.nuscenes.format.format_table` and writes the metrics JSON (NaN as null); bad
 input is one line on stderr and exit status 2.
 """
 
@@ -44,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m nsmae.evaluation.nuscenes",
         description="nuScenes detection metrics (mAP, TP errors, NDS), detection_cvpr_2019 semantics.")
-    parser.add_argument("--gt", required=True, help="ground truth JSON: {'samples': ..., 'results': ...}")
+    parser.add_argument("--gt", required=True, help="ground truth JSON: {'samples': ..., 'results': ...}, as "
+                                                    "data_tools/nuscenes_gt.py writes it from an info file")
     parser.add_argument("--pred", required=True, help="submission JSON: {'meta': ..., 'results': ...}")
     parser.add_argument("--out", help="write the metrics JSON here (NaN as null)")
     parser.add_argument("--config", help="JSON file of detection_cvpr_2019 keys to override")
