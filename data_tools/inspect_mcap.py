@@ -1,13 +1,16 @@
 """List what an MCAP log holds, to write the topic config of an ``McapDataset``.
 
-    python data_tools/inspect_mcap.py FILE [--json] [--no-decode]
+    python data_tools/inspect_mcap.py FILE [--json] [--no-decode] [--config-out my_log.py]
 
 Prints the file's profile and writer library, whether it has a summary (or where it is truncated), every topic
 with its schema, message encoding, message count, rate and log-time span, the layout of the first message of each
 sensor topic (point cloud fields, frame, image encoding and size, camera-info frame), the TF tree (static and
 dynamic transforms with their rates), and a starting ``mcap_topics`` config (the lidar topic with the most
 messages; each image topic paired with the camera-info topic of its namespace) to edit and pass to
-``McapDataset`` or ``data_tools/convert_mcap.py --config``. ``--json`` prints the same as one JSON object.
+``McapDataset`` or ``data_tools/convert_mcap.py --config``, with notes on what it chose and could not tell: the
+sensor body frame when the clouds' frame is a rotated child of it in the TF tree, the intensity scale measured on
+the first cloud, only the features the shipped models read, and a range and voxel size from the points' extent.
+``--json`` prints the same as one JSON object; ``--config-out`` writes a pre-training config for the file.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import pprint
 import re
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from nsmae.errors import NsmaeError
 
@@ -40,9 +45,20 @@ def _first_layout(index, topic: str) -> dict:
     data = index.read(pos)
     if dec.kind == "pointcloud":
         c = dec.pointcloud(data)
-        return {"frame_id": c.frame_id, "points": c.num_points, "height": c.height, "width": c.width,
-                "point_step": c.point_step, "is_bigendian": c.is_bigendian,
-                "fields": [{"name": n, "offset": o, "type": t, "count": k} for n, o, t, k in c.fields]}
+        out = {"frame_id": c.frame_id, "points": c.num_points, "height": c.height, "width": c.width,
+               "point_step": c.point_step, "is_bigendian": c.is_bigendian,
+               "fields": [{"name": n, "offset": o, "type": t, "count": k} for n, o, t, k in c.fields]}
+        name = next((n for n in _INTENSITY_NAMES if n in c.field_names()), None)
+        cols = ["x", "y", "z"] + ([name] if name else [])
+        pts = c.columns(cols, f"{index.path}: topic {topic!r}").astype(np.float64)
+        hit = np.isfinite(pts).all(1) & (np.abs(pts[:, :3]).sum(1) > 0)  # all-zero points are no return
+        if hit.any():
+            out["extent"] = {"xyz": pts[hit, :3][:: max(1, int(hit.sum()) // 20000)].round(3).tolist()}
+            if name is not None:  # the intensity scale, measured on the returns
+                v = pts[hit, 3]
+                out["intensity"] = {"field": name, "min": float(v.min()), "max": float(v.max()),
+                                    "p99": float(np.percentile(v, 99)), "returns": int(hit.sum())}
+        return out
     if dec.kind in ("image", "compressed_image"):
         m = dec.image(data)
         if m.compressed:
@@ -55,17 +71,114 @@ def _first_layout(index, topic: str) -> dict:
     return {}
 
 
-def _suggest(topics: list[dict], layouts: dict) -> dict:
+_INTENSITY_NAMES = ("intensity", "i", "reflectivity")
+
+
+def _nice_ceiling(v: float) -> float:
+    """The full-scale value a raw intensity maximum suggests: 1, 255, 65535, else ``v`` rounded up (2 digits)."""
+    for full in (1.0, 255.0, 65535.0):
+        if v <= full * 1.000001 and v > full / 4:
+            return full
+    digits = 10 ** max(0, int(np.floor(np.log10(max(v, 1e-9)))) - 1)
+    return float(np.ceil(v / digits) * digits)
+
+
+def _sensor_frame(tree, frame: str) -> tuple[str, str | None]:
+    """The frame to read points in: ``frame``, or the static parent it is a rotated copy of (same sensor).
+
+    Drivers such as Ouster's publish points in a frame turned about z (``os1_lidar``: 180 degrees) under the
+    sensor's body frame (``os1_sensor``, x forward by REP 103). A parent that is linked to ``frame`` by a
+    static transform, shares its name stem (``os1_``) and is rotated relative to it is suggested instead.
+    """
+    if tree is None or frame not in tree or frame not in getattr(tree, "_edges", {}):
+        return frame, None
+    edge = tree._edges[frame]
+    stem = re.split(r"[_/]", frame)[0]
+    if not edge.static or not edge.parent.startswith(stem):
+        return frame, None
+    tree._finalize()
+    m = np.asarray(edge.mat, dtype=np.float64)  # child -> parent
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    if angle < 1.0:
+        return frame, None
+    yaw = float(np.degrees(np.arctan2(m[1, 0], m[0, 0])))
+    return edge.parent, (f"the clouds' frame {frame!r} is turned {angle:.0f} degrees (yaw {yaw:.0f}) relative to "
+                         f"its static parent {edge.parent!r}, the sensor's body frame: points are read in "
+                         f"{edge.parent!r} (x forward, y left, z up); set lidar.frame=None to keep {frame!r}")
+
+
+#: voxel sizes a suggested grid picks from (m), and the tiny configs' grid: about 256 cells a side, 40 z layers
+_VOXELS = (0.05, 0.1, 0.125, 0.2, 0.25, 0.4, 0.5)
+_CELLS, _Z_LAYERS, _VZ = 256, 40, 0.2
+
+
+def _suggest_geometry(xyz: np.ndarray) -> tuple[dict, str]:
+    """A square range covering 99 % of the returns, about 256 voxels a side, 8 m of z at 0.2 m (the tiny
+    sparse encoder's 40 layers), every side a whole number of 8-voxel blocks (strides 4 and 8 divide it)."""
+    r99 = float(np.percentile(np.hypot(xyz[:, 0], xyz[:, 1]), 99))
+    vxy = min(_VOXELS, key=lambda v: abs(2 * r99 / v - _CELLS))
+    block = 8 * vxy
+    half = max(block, float(np.ceil(r99 / block) * block))
+    zlo, zhi = (float(v) for v in np.percentile(xyz[:, 2], [0.5, 99.5]))
+    span = _Z_LAYERS * _VZ
+    zmin = -3.0  # the configs' default window [-3, 5] m when the returns fit in it with 0.5 m to spare
+    if zlo - 0.5 < zmin or zhi + 0.5 > zmin + span:
+        zmin = float(np.floor((zlo - 0.5) / _VZ) * _VZ)
+    rng = [-half, -half, round(zmin, 3), half, half, round(zmin + span, 3)]
+    note = (f"range from the first cloud: 99 % of the returns within {r99:.1f} m horizontally, z {zlo:.1f} .. "
+            f"{zhi:.1f} m: point_cloud_range {rng} at voxel_size [{vxy}, {vxy}, {_VZ}] "
+            f"({int(round(2 * half / vxy))} x {int(round(2 * half / vxy))} x {_Z_LAYERS} voxels)")
+    return {"point_cloud_range": rng, "voxel_size": [vxy, vxy, _VZ]}, note
+
+
+def _suggest(topics: list[dict], layouts: dict, tree=None, model_features: int = 4) -> dict:
+    """A starting McapDataset topic config and the notes a user must read (``cfg['notes']``)."""
     lidar = [t for t in topics if t["kind"] == "pointcloud"]
     infos = [t["topic"] for t in topics if t["kind"] == "camera_info"]
     cfg: dict = {}
+    notes: list[str] = []
     if lidar:
         best = max(lidar, key=lambda t: t["count"])
-        names = [f["name"] for f in layouts.get(best["topic"], {}).get("fields", [])]
-        feats = ["x", "y", "z"] + [f for f, cands in (("intensity", ("intensity", "i", "reflectivity")),
-                                                     ("ring", ("ring", "channel", "laser_id", "line")))
-                                   if any(c in names for c in cands)]
-        cfg["lidar"] = {"topic": best["topic"], "features": feats}
+        lay = layouts.get(best["topic"], {})
+        names = [f["name"] for f in lay.get("fields", [])]
+        lid: dict = {"topic": best["topic"]}
+        frame, why = _sensor_frame(tree, lay.get("frame_id", "")) if lay.get("frame_id") else ("", None)
+        if why:
+            lid["frame"] = frame
+            notes.append(why)
+        # Only what the model reads: x, y, z and intensity (the configs' 4-feature voxel encoders).
+        inten = next((n for n in _INTENSITY_NAMES if n in names), None)
+        feats = ["x", "y", "z"] + (["intensity"] if inten else [])
+        lid["features"] = feats[:model_features]
+        if inten and inten != "intensity":
+            lid["fields"] = {"intensity": inten}
+        unused = [n for n in ("ring", "channel", "laser_id", "line", "t", "time") if n in names]
+        if unused:
+            notes.append(f"fields {unused} are not read: the voxel encoders of the shipped configs take "
+                         f"{model_features} features (x, y, z, intensity); to use one, add it to lidar.features and "
+                         f"raise the encoder's num_features / in_channels")
+        stats = lay.get("intensity")
+        if stats:
+            full = _nice_ceiling(stats["max"])
+            lid["intensity_range"] = [0.0, full]
+            lid["normalize_intensity"] = True
+            notes.append(f"intensity ({stats['field']!r}) measured on the first cloud: {stats['min']:g} .. "
+                         f"{stats['max']:g} (99th percentile {stats['p99']:g}, {stats['returns']} returns); "
+                         f"intensity_range [0, {full:g}] maps it to [0, 1]. Check it on a longer stretch of the log: "
+                         f"brighter returns elsewhere would map above 1")
+        elif not inten:
+            notes.append("the clouds have no intensity field: use 3 features (x, y, z) and a 3-feature voxel encoder")
+        lid["drop_invalid"] = True
+        cfg["lidar"] = lid
+        if "extent" in lay:
+            xyz = np.asarray(lay.pop("extent")["xyz"], dtype=np.float64)
+            if why:  # the points as McapDataset returns them, in the chosen frame
+                tree._finalize()
+                m = np.asarray(tree._edges[lay["frame_id"]].mat, dtype=np.float64)
+                xyz = xyz @ m[:3, :3].T + m[:3, 3]
+            geo, note = _suggest_geometry(xyz)
+            cfg["geometry"] = geo
+            notes.append(note)
     cams = {}
     for t in topics:  # an image topic and the camera-info topic of its namespace make a camera
         if t["kind"] not in ("image", "compressed_image"):
@@ -77,6 +190,10 @@ def _suggest(topics: list[dict], layouts: dict) -> dict:
         name = re.sub(r"[^A-Za-z0-9]+", "_", ns).upper()
         cams.setdefault(name, {"image_topic": t["topic"], "info_topic": info})
     cfg["cameras"] = cams
+    if not cams:
+        notes.append("no camera: no image topic has a camera-info topic in its namespace (give cam_intrinsic "
+                     "instead)")
+    cfg["notes"] = notes
     return cfg
 
 
@@ -100,7 +217,7 @@ def inspect(path: str, decode: bool = True) -> dict:
     topics = ix.topic_summary()
     for t in topics:
         t["kind"] = schema_kind(t["schema"]) if t["schema"] else None
-    layouts, tree_text, frames = {}, "", []
+    layouts, tree_text, frames, tree = {}, "", [], None
     if decode:
         for t in topics:
             if t["kind"] in ("pointcloud", "image", "compressed_image", "camera_info") and t["count"]:
@@ -119,7 +236,7 @@ def inspect(path: str, decode: bool = True) -> dict:
         "start": int(ix.msg_log_time.min()) if len(ix) else None,
         "end": int(ix.msg_log_time.max()) if len(ix) else None,
         "truncation": str(ix.truncation) if ix.truncation else None, "topics": topics, "layouts": layouts,
-        "tf_tree": tree_text, "frames": frames, "suggested_config": _suggest(topics, layouts),
+        "tf_tree": tree_text, "frames": frames, "suggested_config": _suggest(topics, layouts, tree),
     }
 
 
@@ -159,11 +276,47 @@ def render(r: dict) -> str:
     lines.append("\nTF tree:")
     lines.extend("  " + x for x in (r["tf_tree"] or "(not decoded)").splitlines())
     lines.append("\nsuggested topic config (edit, then use as McapDataset arguments or convert_mcap.py --config):")
-    lines.append("mcap_topics = " + pprint.pformat(r["suggested_config"], sort_dicts=False, width=100))
-    if not r["suggested_config"].get("cameras"):
-        lines.append("# no camera: no image topic has a camera-info topic in its namespace (give cam_intrinsic "
-                     "instead)")
+    cfg = {k: v for k, v in r["suggested_config"].items() if k not in ("notes", "geometry")}
+    lines.append("mcap_topics = " + pprint.pformat(cfg, sort_dicts=False, width=100))
+    geo = r["suggested_config"].get("geometry")
+    if geo:
+        lines.append(f"point_cloud_range = {geo['point_cloud_range']}")
+        lines.append(f"voxel_size = {geo['voxel_size']}")
+    for note in r["suggested_config"].get("notes", []):
+        lines.append(f"# note: {note}")
     return "\n".join(lines)
+
+
+PRETRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "nsmae" / "nsmae_centerpoint-tiny_pretrain_mcap.py"
+
+
+def config_text(r: dict, base: Path = PRETRAIN_CONFIG) -> str:
+    """A pre-training config for the inspected file: the shipped MCAP config with its five variables set."""
+    s = r["suggested_config"]
+    if "lidar" not in s:
+        raise NsmaeError(f"{r['file']}: no point-cloud topic, so there is no lidar pre-training to configure")
+    path = Path(r["file"]).resolve()
+    topics = {"lidar": s["lidar"], "cameras": {}}  # the lidar embedding; the cameras are listed in the notes
+    geo = s.get("geometry") or {"point_cloud_range": [-32.0, -32.0, -3.0, 32.0, 32.0, 5.0],
+                                "voxel_size": [0.25, 0.25, 0.2]}
+    notes = "".join(f"# - {n}\n" for n in s.get("notes", []))
+    return (
+        f"# NS-MAE pre-training of the tiny lidar embedding on {path.name}, written by data_tools/inspect_mcap.py\n"
+        f"# ({dt.datetime.now().strftime('%Y-%m-%d %H:%M')}). Check these notes, then: python train.py THIS_FILE\n"
+        f"{notes}"
+        f"_base_ = [{str(base)!r}]\n\n"
+        f"data_root = {str(path.parent)!r}\n"
+        f"mcap_files = [{path.name!r}]\n"
+        f"mcap_topics = {pprint.pformat(topics, sort_dicts=False, width=100)}\n"
+        f"point_cloud_range = {geo['point_cloud_range']!r}\n"
+        f"voxel_size = {geo['voxel_size']!r}\n\n"
+        "# What follows from the five variables (as in the base config).\n"
+        "geometry = dict(point_cloud_range=point_cloud_range, voxel_size=voxel_size)\n"
+        "_dataset = dict(_delete_=True, type=\"McapDataset\", data_root=data_root, files=mcap_files, **mcap_topics)\n"
+        "train_dataloader = dict(dataset=dict(_dataset, pipeline=train_pipeline))\n"
+        "val_dataloader = dict(dataset=dict(_dataset, pipeline=test_pipeline))\n"
+        "test_dataloader = val_dataloader\n"
+    )
 
 
 def main(argv=None) -> int:
@@ -171,6 +324,8 @@ def main(argv=None) -> int:
     p.add_argument("file", help="the .mcap file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.add_argument("--no-decode", action="store_true", help="only the index: no message layouts or TF tree")
+    p.add_argument("--config-out", metavar="PY", help="also write a lidar pre-training config for this file (the "
+                   "shipped configs/nsmae/nsmae_centerpoint-tiny_pretrain_mcap.py with the suggested values)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="%(message)s")
     try:
@@ -181,6 +336,14 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(r, indent=1) if args.json else render(r))
+    if args.config_out:
+        try:
+            text = config_text(r)
+        except NsmaeError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        Path(args.config_out).write_text(text)
+        print(f"\nwrote {args.config_out}: python train.py {args.config_out}", file=sys.stderr)
     return 0
 
 

@@ -37,15 +37,16 @@ def test_shipped_pretrainings_and_their_finetunes_read_the_same_inputs(pre, fine
 
 def test_every_difference_is_named():
     a = _meta("nsmae/nsmae_bevfusion-tiny_pretrain_synthetic.py")
+    a["lidar"]["intensity"] = [0.0, 1.0]  # what the runner reads from the built dataset's metainfo
     assert a["lidar"]["use_dims"] == [0, 1, 2, 3] and a["images"]["size"] == [64, 176]
     assert a["geometry"]["voxel_size"] == [0.25, 0.25, 0.2]
     b = copy.deepcopy(a)
     b["geometry"]["voxel_size"][0] = 0.2
-    b["lidar"]["normalize_intensity"] = True
+    b["lidar"]["intensity"] = [0.0, 255.0]
     b["images"]["mean"] = [123.675, 116.28, 103.53]
     diffs = compare_inputs(a, b)
     assert any(d.startswith("geometry.voxel_size[0]: 0.25 vs 0.2") for d in diffs)
-    assert "lidar.normalize_intensity: False vs True" in diffs
+    assert "lidar.intensity[1]: 1.0 vs 255.0" in diffs
     assert any(d.startswith("images.mean[0]: 0.485 vs 123.675") for d in diffs)
     # a lidar-only fine-tune of a camera + lidar export: the camera weights go unused, not a difference
     lidar_only = {k: v for k, v in a.items() if k != "images"} | {"modalities": ["lidar"]}

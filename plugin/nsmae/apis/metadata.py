@@ -2,7 +2,8 @@
 
 ``input_metadata(cfg)`` collects, from a training config, what the embedding's weights assume about their
 inputs: the modalities, the geometry (range, voxel size), the lidar frame and point features (the loaded
-columns, the intensity scale, the time-lag column), the image size and normalisation. The runner writes it
+columns, the intensity range the model sees, the time-lag column), the image size and
+normalisation. The runner writes it
 into every checkpoint (``meta.inputs``) and the embedding exports carry it; when a fine-tune loads an export
 (``load_from``), :func:`compare_inputs` names every difference and the runner refuses the load
 (``load_cfg = dict(check_inputs=False)`` loads anyway, for a user who means it).
@@ -38,8 +39,19 @@ def _step(pipeline, kind: str) -> Mapping | None:
     return None
 
 
-def input_metadata(cfg: Mapping) -> dict:
-    """The inputs an embedding trained with ``cfg`` reads (JSON-able; absent parts are left out)."""
+def _seen_range(normalize: bool, raw) -> list | None:
+    """The intensity range the model sees: [0, 1] when normalised, else the raw range (None: unknown)."""
+    if normalize:
+        return [0.0, 1.0]
+    return None if raw is None else [float(v) for v in raw]
+
+
+def input_metadata(cfg: Mapping, dataset: Any = None) -> dict:
+    """The inputs an embedding trained with ``cfg`` reads (JSON-able; absent parts are left out; None: unknown).
+
+    ``dataset``: the built training dataset, whose infos' ``metainfo.intensity_range`` says the raw intensity
+    scale of an info dataset (unknown from the config alone).
+    """
     model = cfg.get("model") or {}
     det = model.get("detector", model) if model.get("type") == "NSMAEPretrainer" else model
     emb = det.get("embedding") or {}
@@ -55,16 +67,17 @@ def input_metadata(cfg: Mapping) -> dict:
         if ds.get("type") == "McapDataset":
             lc = ds.get("lidar") or {}
             lc = {"topic": lc} if isinstance(lc, str) else lc
-            lidar["frame"] = lc.get("frame") or "the messages' frame_id"
+            lidar["frame"] = lc.get("frame")  # None: the messages' frame_id
             lidar["features"] = _plain(lc.get("features", ["x", "y", "z", "intensity"]))
-            lidar["intensity_range"] = _plain(lc.get("intensity_range"))
-            lidar["normalize_intensity"] = bool(lc.get("normalize_intensity", False))
+            lidar["intensity"] = _seen_range(bool(lc.get("normalize_intensity", False)),
+                                             lc.get("intensity_range", (0.0, 255.0)))
             lidar["time_lag"] = bool(lc.get("time_lag", False))
         else:
             lp = _step(pipeline, "LoadPoints") or {}
-            lidar["frame"] = "the infos' lidar frame"
+            meta = getattr(dataset, "metainfo", None) or {}
+            lidar["frame"] = None  # the infos' lidar frame: no name to compare
             lidar["use_dims"] = _plain(lp.get("use_dims"))
-            lidar["normalize_intensity"] = bool(lp.get("normalize_intensity", False))
+            lidar["intensity"] = _seen_range(bool(lp.get("normalize_intensity", False)), meta.get("intensity_range"))
             lidar["time_lag"] = bool(lp.get("time_lag", True))
         out["lidar"] = lidar
     if "camera" in modalities:
@@ -75,6 +88,8 @@ def input_metadata(cfg: Mapping) -> dict:
 
 
 def _diff(a: Any, b: Any, path: str, out: list[str]) -> None:
+    if a is None or b is None:  # unknown on one side: nothing to compare
+        return
     if isinstance(a, Mapping) and isinstance(b, Mapping):
         for k in sorted(set(a) & set(b)):
             _diff(a[k], b[k], f"{path}.{k}" if path else k, out)

@@ -193,7 +193,7 @@ class Runner:
             self.logger.info(f"load_from {path}: it records no input metadata (an older or third-party file); "
                              f"its inputs cannot be checked against this config's")
             return
-        diffs = compare_inputs(trained, input_metadata(self.cfg))
+        diffs = compare_inputs(trained, input_metadata(self.cfg, self.train_loader.dataset))
         if diffs:
             raise CheckpointError(
                 f"load_from {path}: its weights were trained on other inputs than this config gives ("
@@ -272,8 +272,7 @@ class Runner:
             if unknown:
                 raise ConfigError(f"load_cfg: unknown keys {sorted(unknown)}; accepted: prefix_map, strict, "
                                   f"check_inputs")
-            if lc.get("check_inputs", True):
-                self._check_load_inputs(load_from)
+            self._check_inputs_of = load_from if lc.get("check_inputs", True) else None  # once the data is built
             load_weights(self.model, load_from, prefix_map=lc.get("prefix_map"), strict=bool(lc.get("strict", False)),
                          logger=self.logger)
         if self.world_size > 1:
@@ -300,6 +299,8 @@ class Runner:
             self.val_loader = build_dataloader(cfg.val_dataloader, train=False, seed=self.seed, path="val_dataloader",
                                                context=ctx)
         self._check_classes(self.train_loader, self.val_loader, self.evaluators)
+        if getattr(self, "_check_inputs_of", None):
+            self._check_load_inputs(self._check_inputs_of)
         self.bpe = batches_per_epoch(self.train_loader)
         self.total_iters = self.max_iters if not self.by_epoch else self.max_epochs * self.bpe
         if self.by_epoch and self.max_iters is not None and self.max_iters < self.total_iters:
@@ -338,7 +339,8 @@ class Runner:
                 "best": dict(self.best),
                 "early_stop": dict(self.early_stop_state),
                 "config": self.cfg.pretty_text,
-                "inputs": input_metadata(self.cfg),  # what the weights read (exports carry it; load_from checks it)
+                # what the weights read (exports carry it; load_from checks it)
+                "inputs": input_metadata(self.cfg, getattr(getattr(self, "train_loader", None), "dataset", None)),
                 "time": time.strftime("%Y-%m-%d %H:%M:%S"),
             },
             "state_dict": self.model.state_dict(),
@@ -654,8 +656,8 @@ class Runner:
 
     def _val_summary(self, metrics: Mapping[str, Any]) -> str:
         """``val epoch E: mAP 0.3120  NDS 0.3290 ... (+K more in <json>)``: headline metrics only."""
-        picks = [k for k in (self.save_best, (self.early_stopping or {}).get("monitor")) if k in metrics]
-        picks += [k for k in self.HEADLINE if k in metrics and k not in picks]
+        picks = list(dict.fromkeys(k for k in (self.save_best, (self.early_stopping or {}).get("monitor"),
+                                               *self.HEADLINE) if k in metrics))
         if not picks:
             picks = list(metrics)[:6]
         rest = len(metrics) - len(picks)
