@@ -28,8 +28,8 @@ def test_test_py_writes_submission_and_detection_images(synthetic_root, tmp_path
     model = build_model(cfg)
     ckpt = tmp_path / "ckpt.pth"
     atomic_torch_save({"state_dict": model.state_dict()}, ckpt)
-    out, show = tmp_path / "results.json", tmp_path / "show"
-    metrics = Runner(cfg).test(ckpt, out=out, show_dir=show)
+    out, show, mc = tmp_path / "results.json", tmp_path / "show", tmp_path / "preds.mcap"
+    metrics = Runner(cfg).test(ckpt, out=out, show_dir=show, out_mcap=mc, show_score_thr=0.0)
     assert {"mAP", "NDS", "car_AP"} <= set(metrics)
     res = json.loads(out.read_text())
     assert res["metrics"] == metrics and len(res["predictions"]) == 2
@@ -48,6 +48,18 @@ def test_test_py_writes_submission_and_detection_images(synthetic_root, tmp_path
         gt["results"][g["sample_token"]] = g["gt_nusc_boxes"]
     again = evaluate_nuscenes(gt, sub, cfg.val_evaluator["config"])
     assert again["NDS"] == metrics["NDS"]
+    # --out-mcap: the predictions as boxes beside the sensor topics and the ground truth, one message per sample
+    from mcap.reader import make_reader
+
+    with open(mc, "rb") as f:
+        msgs = {}
+        for _, channel, msg in make_reader(f).iter_messages():
+            msgs.setdefault(channel.topic, []).append(msg)
+    assert {"/LIDAR_TOP/points", "/gt/boxes/scene", "/pred/boxes/scene", "/pred/boxes/markers"} <= set(msgs)
+    assert len(msgs["/pred/boxes/scene"]) == 2
+    first_pred = json.loads(msgs["/pred/boxes/scene"][0].data)["entities"]
+    token = msgs["/pred/boxes/scene"][0].log_time == msgs["/LIDAR_TOP/points"][0].log_time
+    assert token and len(first_pred) == len(res["predictions"][0]["boxes_3d"])  # threshold 0: every box
     pngs = sorted(show.glob("*.png"))
     assert len(pngs) == 2 and all(p.stat().st_size > 10_000 for p in pngs)
     _keep(pngs[0])

@@ -96,13 +96,16 @@ def _test(argv) -> None:
     p.add_argument("--out", help="write metrics and predictions to this JSON file (plus, beside it, the nuScenes "
                                  "submission <stem>_nusc.json and/or KITTI labels <stem>_kitti/)")
     p.add_argument("--show-dir", help="write one PNG per sample with predicted and GT boxes on cameras and BEV")
-    p.add_argument("--show-score-thr", type=float, default=0.3, help="score threshold of the drawn predictions")
+    p.add_argument("--show-score-thr", type=float, default=0.3, help="score threshold of the drawn predictions "
+                                                                      "(and of those written to --out-mcap)")
+    p.add_argument("--out-mcap", help="write the predictions as boxes to this MCAP (foxglove.SceneUpdate and ROS 2 "
+                                      "MarkerArray; for an info dataset beside its sensor topics and ground truth)")
     _common_args(p)
     args = p.parse_args(argv)
 
     cfg = _load_cfg(args)
     Runner(cfg, launcher=args.launcher).test(args.checkpoint, out=args.out, show_dir=args.show_dir,
-                                             show_score_thr=args.show_score_thr)
+                                             show_score_thr=args.show_score_thr, out_mcap=args.out_mcap)
 
 
 def train_main(argv: list[str] | None = None) -> None:

@@ -27,6 +27,8 @@ from nsmae import register_all_modules
 from nsmae.apis.builders import build_metrics, build_model, check_classes, config_context
 from nsmae.apis.metadata import compare_inputs, input_metadata
 from nsmae.config import Config
+from nsmae.datasets import MultiModalDataset
+from nsmae.datasets.mcap import Ros2McapWriter, export_infos_to_mcap
 from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
 from nsmae.fileio import atomic_write_json, json_safe
 from nsmae.registry import HOOKS
@@ -668,6 +670,9 @@ class Runner:
             else ""
         return f"val {where}: {body}{more}"
 
+    def _write_mcap(self, dataset, predictions, stamps, out, score_thr) -> None:
+        _write_mcap_predictions(self, dataset, predictions, stamps, out, score_thr)
+
     @staticmethod
     def _rule_for(name: str, rule: str | None) -> str:
         if rule is not None:
@@ -719,7 +724,8 @@ class Runner:
 
     # ------------------------------------------------------------------ test
     def test(self, checkpoint: str | os.PathLike, out: str | os.PathLike | None = None,
-             show_dir: str | os.PathLike | None = None, show_score_thr: float = 0.3) -> dict[str, float]:
+             show_dir: str | os.PathLike | None = None, show_score_thr: float = 0.3,
+             out_mcap: str | os.PathLike | None = None) -> dict[str, float]:
         """Evaluate ``checkpoint`` on ``test_dataloader`` (or ``val_dataloader``); optionally write results.
 
         ``out`` (JSON) gets the metrics and the per-sample predictions (dense maps left out); beside it, the
@@ -728,6 +734,10 @@ class Runner:
         KittiMetric.
         ``show_dir`` gets one PNG per sample with the predicted (score >= ``show_score_thr``) and GT boxes
         on the cameras and in BEV.
+        ``out_mcap`` gets the predictions (score >= ``show_score_thr``) as boxes (``/pred/boxes/scene``,
+        ``foxglove.SceneUpdate``; ``/pred/boxes/markers``, ROS 2 MarkerArray): for an info dataset beside its
+        sensor topics and ground truth (``export_infos_to_mcap``); for an MCAP log in the log's lidar frame at
+        its lidar stamps, a file to open in Foxglove together with the log.
         """
         self.logger = RunLogger(None)
         seed_everything(self.seed, self.deterministic)
@@ -743,19 +753,32 @@ class Runner:
                                   context=config_context(self.cfg))
         self._check_classes(loader, None, evaluators)
         on_batch = None
+        stamps: dict[str, tuple[float, str]] = {}  # sample token -> (lidar stamp, lidar frame), for out_mcap
+        if out_mcap is not None:
+            def on_batch(batch, preds):
+                for i in range(len(preds)):
+                    if "timestamp" in batch and "sample_token" in batch:
+                        frame = batch["lidar_frame"][i] if "lidar_frame" in batch else "LIDAR_TOP"
+                        stamps[str(batch["sample_token"][i])] = (float(batch["timestamp"][i]), str(frame))
         if show_dir is not None:
             classes = getattr(self.model, "classes", None) or CLASSES
             shown = [0]
 
+            record_stamps = on_batch
+
             def on_batch(batch, preds):
+                if record_stamps is not None:
+                    record_stamps(batch, preds)
                 for i in range(len(preds)):
                     if not isinstance(preds[i], dict) or "boxes_3d" not in preds[i]:
                         continue
                     rec = detection_record(batch, preds, i, classes, show_score_thr)
                     save_detections(rec, Path(show_dir) / f"{_safe_name(rec['name'])}.png")
                     shown[0] += 1
-        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None, on_batch=on_batch,
-                                             formats_out=out)
+        metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None or out_mcap is not None,
+                                             on_batch=on_batch, formats_out=out)
+        if out_mcap is not None and dist.is_main_process():
+            self._write_mcap(loader.dataset, predictions, stamps, out_mcap, show_score_thr)
         if show_dir is not None and dist.is_main_process():
             print(f"{shown[0]} detection images written to {show_dir}")
         if dist.is_main_process():
@@ -768,6 +791,28 @@ class Runner:
                 print(f"results written to {out}")
         self.logger.close()
         return metrics
+
+
+def _write_mcap_predictions(runner: Runner, dataset, predictions: list, stamps: Mapping, out, score_thr: float):
+    classes = list(getattr(runner.model, "classes", None) or CLASSES)
+    if isinstance(dataset, MultiModalDataset):
+        r = export_infos_to_mcap(dataset.ann_file, out, data_root=dataset.data_root, predictions=predictions,
+                                 score_thr=score_thr, class_names=classes)
+        print(f"{len(predictions)} predictions written beside the sensor topics of {r['samples']} samples to {out}")
+        return
+    n = 0
+    with Ros2McapWriter(out) as w:
+        for p in predictions:
+            token = str(p.get("sample_token")) if isinstance(p, dict) else None
+            if token not in stamps or "boxes_3d" not in p:
+                continue
+            t, frame = stamps[token]
+            scores = np.asarray(p.get("scores_3d", []), np.float64).reshape(-1)
+            keep = scores >= score_thr
+            w.boxes("/pred/boxes", int(round(t * 1e9)), frame, np.asarray(p["boxes_3d"], np.float64)[keep],
+                    np.asarray(p["labels_3d"], np.int64)[keep], classes, scores=scores[keep])
+            n += 1
+    print(f"{n} samples of predictions written to {out} (in the log's lidar frame and stamps: open it with the log)")
 
 
 def _fmt_time(seconds: float) -> str:

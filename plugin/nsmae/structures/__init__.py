@@ -38,6 +38,7 @@ from nsmae.structures.boxes import (
 )
 from nsmae.structures.classes import (
     ATTRIBUTES,
+    CLASS_COLOURS,
     CLASSES,
     DEFAULT_ATTRIBUTE,
     KITTI_CLASSES,
@@ -72,7 +73,8 @@ from nsmae.structures.nuscenes import (
 from nsmae.structures.sample import camera_block, pose_block, project_to_images
 
 __all__ = [
-    "CLASSES", "MAP_LAYERS", "ATTRIBUTES", "DEFAULT_ATTRIBUTE", "KITTI_CLASSES", "NUSCENES_CAMERAS",
+    "CLASSES",
+    "CLASS_COLOURS", "MAP_LAYERS", "ATTRIBUTES", "DEFAULT_ATTRIBUTE", "KITTI_CLASSES", "NUSCENES_CAMERAS",
     "check_same_classes", "require_classes", "box_corners", "wrap_angle", "transform_points", "transform_boxes",
     "points_in_boxes",
     "valid_box_mask",

@@ -32,6 +32,14 @@ DEFAULT_ATTRIBUTE = {
 }
 #: KITTI classes.
 KITTI_CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+#: One RGB colour (0-255) per class, for every drawing of boxes (previews, MCAP scene updates and markers).
+CLASS_COLOURS = {
+    "car": (40, 160, 255), "truck": (255, 120, 40), "construction_vehicle": (255, 200, 0), "bus": (200, 60, 200),
+    "trailer": (60, 110, 150), "barrier": (220, 220, 220), "motorcycle": (80, 255, 80), "bicycle": (180, 255, 0),
+    "pedestrian": (255, 60, 60), "traffic_cone": (255, 140, 0),
+    "Car": (40, 160, 255), "Pedestrian": (255, 60, 60), "Cyclist": (180, 255, 0),
+}
 #: The nuScenes camera rig, in the order cameras are stacked (N axis).
 NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 

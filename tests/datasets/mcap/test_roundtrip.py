@@ -57,8 +57,10 @@ def test_export_reads_back_exactly(synthetic_root, tmp_path):
     infos = load_infos(synthetic_root / "infos_train.json")
     bins = [np.fromfile(synthetic_root / s["lidar"]["path"], "<f4").reshape(-1, 5) for s in infos["data_list"]]
     seen = {}
+    cdr = [t for t in rep["topics"] if not t.endswith("/scene")] + ["/tf_static"]  # the SceneUpdates are JSON
     with open(out, "rb") as f:
-        for schema, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for schema, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=cdr):
             seen.setdefault(channel.topic, schema.name)
             if channel.topic == "/LIDAR_TOP/points":
                 assert [fd.name for fd in msg.fields] == meta["point_features"]

@@ -20,6 +20,7 @@ Keyframes only: sweeps are not exported. Reading the file back with :class:`~nsm
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 
 from nsmae.datasets.infos import load_infos, resolve_path
 from nsmae.errors import DataError
-from nsmae.structures import rotmat_to_quaternion
+from nsmae.structures import CLASS_COLOURS, rotmat_to_quaternion
 
 __all__ = ["Ros2McapWriter", "export_infos_to_mcap", "ROS2_MSGDEFS", "LIDAR_FRAME", "EGO_FRAME", "GLOBAL_FRAME"]
 
@@ -61,6 +62,25 @@ ROS2_MSGDEFS = {
         ("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME),
         ("sensor_msgs/RegionOfInterest", "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\n"
                                          "bool do_rectify\n")),
+    # visualization_msgs/Marker as ROS 2 Foxy / Galactic define it (later distributions add texture and mesh-file
+    # fields; the definition travels with the file, so every reader decodes it).
+    "visualization_msgs/msg/MarkerArray": _msgdef(
+        "Marker[] markers\n",
+        ("visualization_msgs/Marker",
+         "int32 ARROW=0\nint32 CUBE=1\nint32 SPHERE=2\nint32 CYLINDER=3\nint32 LINE_STRIP=4\nint32 LINE_LIST=5\n"
+         "int32 CUBE_LIST=6\nint32 SPHERE_LIST=7\nint32 POINTS=8\nint32 TEXT_VIEW_FACING=9\nint32 MESH_RESOURCE=10\n"
+         "int32 TRIANGLE_LIST=11\nint32 ADD=0\nint32 MODIFY=0\nint32 DELETE=2\nint32 DELETEALL=3\n"
+         "std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_msgs/Pose pose\n"
+         "geometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\nbuiltin_interfaces/Duration lifetime\n"
+         "bool frame_locked\ngeometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] colors\nstring text\n"
+         "string mesh_resource\nbool mesh_use_embedded_materials\n"),
+        ("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME),
+        ("geometry_msgs/Pose", "Point position\nQuaternion orientation\n"),
+        ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
+        ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
+        ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+        ("std_msgs/ColorRGBA", "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"),
+        ("builtin_interfaces/Duration", "int32 sec\nuint32 nanosec\n")),
     "tf2_msgs/msg/TFMessage": _msgdef(
         "geometry_msgs/TransformStamped[] transforms\n",
         ("geometry_msgs/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"),
@@ -71,11 +91,61 @@ ROS2_MSGDEFS = {
 }
 
 
+#: JSON schema of the ``foxglove.SceneUpdate`` messages written here (the fields of Foxglove's published
+#: SceneUpdate / SceneEntity / CubePrimitive / TextPrimitive schemas that boxes use; JSON encoding).
+SCENE_UPDATE_SCHEMA = {
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "$comment": "Boxes written by nsmae; field names as Foxglove's published foxglove.SceneUpdate",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {"type": "array", "items": {"type": "object", "properties": {
+            "timestamp": {"$ref": "#/$defs/time"}, "frame_id": {"type": "string"}, "id": {"type": "string"},
+            "lifetime": {"$ref": "#/$defs/duration"}, "frame_locked": {"type": "boolean"},
+            "metadata": {"type": "array", "items": {"type": "object", "properties": {
+                "key": {"type": "string"}, "value": {"type": "string"}}}},
+            "cubes": {"type": "array", "items": {"type": "object", "properties": {
+                "pose": {"$ref": "#/$defs/pose"}, "size": {"$ref": "#/$defs/vector3"},
+                "color": {"$ref": "#/$defs/color"}}}},
+            "texts": {"type": "array", "items": {"type": "object", "properties": {
+                "pose": {"$ref": "#/$defs/pose"}, "billboard": {"type": "boolean"}, "font_size": {"type": "number"},
+                "scale_invariant": {"type": "boolean"}, "color": {"$ref": "#/$defs/color"},
+                "text": {"type": "string"}}}},
+        }}},
+    },
+    "$defs": {
+        "time": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "duration": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "vector3": {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}},
+        "pose": {"type": "object", "properties": {
+            "position": {"$ref": "#/$defs/vector3"},
+            "orientation": {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}}},
+        "color": {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}},
+    },
+}
+
+
+def _box_poses(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (M, 3) and (x, y, z, w) quaternions (M, 4) of lidar boxes (x, y, z, dx, dy, dz, yaw, ...)."""
+    yaw = boxes[:, 6]
+    quat = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
+    return boxes[:, :3], quat
+
+
 def _stamp(ns: int) -> dict:
     ns = int(ns)
     if ns < 0:
         raise DataError(f"Ros2McapWriter: ROS 2 stamps must be >= 0, got {ns} ns (set a later start_time)")
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+#: the Marker fields a box or text marker leaves at their defaults
+_EMPTY_MARKER = {"pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0,
+                                                                                     "w": 1.0}},
+                 "scale": {"x": 0.0, "y": 0.0, "z": 0.0}, "color": {"r": 0.0, "g": 0.0, "b": 0.0, "a": 0.0},
+                 "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False, "points": [], "colors": [], "text": "",
+                 "mesh_resource": "", "mesh_use_embedded_materials": False}
 
 
 def _tf_entry(parent: str, child: str, child2parent: np.ndarray, stamp_ns: int) -> dict:
@@ -107,6 +177,8 @@ class Ros2McapWriter:
         self._fh = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
         self._schemas = {name: self._w.register_msgdef(name, text) for name, text in ROS2_MSGDEFS.items()}
+        self._scene_schema: int | None = None  # foxglove.SceneUpdate (JSON), registered with the first boxes
+        self._json_channels: dict[str, int] = {}
 
     def pointcloud(self, topic: str, stamp_ns: int, frame: str, points: np.ndarray, names: Sequence[str],
                    log_time: int | None = None) -> None:
@@ -144,6 +216,74 @@ class Ros2McapWriter:
         msg = {"transforms": [_tf_entry(p, c, m, stamp_ns) for p, c, m in entries]}
         self._write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage", msg, stamp_ns, log_time)
 
+    def boxes(self, topic: str, stamp_ns: int, frame: str, boxes: np.ndarray, labels: np.ndarray,
+              class_names: Sequence[str], scores: np.ndarray | None = None, log_time: int | None = None,
+              lifetime_s: float = 0.0, scene_update: bool = True) -> None:
+        """3D boxes as a ``foxglove.SceneUpdate`` on ``<topic>/scene`` and a ``visualization_msgs/MarkerArray``
+        on ``<topic>/markers``: one cube per box in its class colour (nsmae.structures.CLASS_COLOURS), and a
+        label text (class, and score when given) above it.
+
+        Args:
+            boxes: (M, >= 7) lidar-frame boxes (x, y, z gravity centre, dx, dy, dz, yaw, ...) in ``frame``.
+            labels: (M,) indices into ``class_names``; scores: optional (M,) confidences (predictions).
+            lifetime_s: how long the boxes stay shown (0: until the next message on the topic replaces them).
+            scene_update: also write the SceneUpdate. It is JSON-encoded (MCAP allows an encoding per channel and
+                Foxglove reads it); a reader that decodes every message with ROS 2's decoder alone should select
+                topics, or the file can be written without it.
+        """
+        boxes = np.asarray(boxes, np.float64).reshape(-1, max(7, np.asarray(boxes).shape[-1] if len(boxes) else 7))
+        labels = np.asarray(labels, np.int64).reshape(-1)
+        if len(labels) != len(boxes) or (scores is not None and len(scores) != len(boxes)):
+            raise DataError(f"Ros2McapWriter.boxes: {len(boxes)} boxes, {len(labels)} labels and "
+                            f"{'no' if scores is None else len(scores)} scores on {topic!r}")
+        if len(labels) and (labels.min() < 0 or labels.max() >= len(class_names)):
+            raise DataError(f"Ros2McapWriter.boxes: labels {labels.min()}..{labels.max()} on {topic!r} do not index "
+                            f"the {len(class_names)} class names")
+        centre, quat = _box_poses(boxes)
+        stamp = _stamp(stamp_ns)
+        life = {"sec": int(lifetime_s), "nsec": int(round((lifetime_s % 1) * 1e9))}
+        entities, markers = [], [{"header": {"stamp": stamp, "frame_id": frame}, "ns": "", "id": 0, "type": 1,
+                                  "action": 3, **_EMPTY_MARKER}]  # DELETEALL, then this message's boxes
+        for i in range(len(boxes)):
+            name = str(class_names[labels[i]])
+            r, g, b = (c / 255.0 for c in CLASS_COLOURS.get(name, (255, 255, 255)))
+            text = name if scores is None else f"{name} {float(scores[i]):.2f}"
+            pose = {"position": dict(zip("xyz", map(float, centre[i]))),
+                    "orientation": dict(zip("xyzw", map(float, quat[i])))}
+            top = {"position": {"x": float(centre[i, 0]), "y": float(centre[i, 1]),
+                                "z": float(centre[i, 2] + boxes[i, 5] / 2 + 0.3)},
+                   "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+            size = {"x": float(boxes[i, 3]), "y": float(boxes[i, 4]), "z": float(boxes[i, 5])}
+            entities.append({
+                "timestamp": {"sec": stamp["sec"], "nsec": stamp["nanosec"]}, "frame_id": frame, "id": f"{topic}/{i}",
+                "lifetime": life, "frame_locked": False,
+                "metadata": [{"key": "class", "value": name}]
+                + ([] if scores is None else [{"key": "score", "value": f"{float(scores[i]):.4f}"}]),
+                "cubes": [{"pose": pose, "size": size, "color": {"r": r, "g": g, "b": b, "a": 0.4}}],
+                "texts": [{"pose": top, "billboard": True, "font_size": 14.0, "scale_invariant": True,
+                           "color": {"r": r, "g": g, "b": b, "a": 1.0}, "text": text}],
+            })
+            head = {"header": {"stamp": stamp, "frame_id": frame}, "ns": topic, "action": 0, **_EMPTY_MARKER,
+                    "lifetime": {"sec": life["sec"], "nanosec": life["nsec"]}}
+            markers.append({**head, "id": 2 * i, "type": 1, "pose": pose, "scale": size,
+                            "color": {"r": r, "g": g, "b": b, "a": 0.4}})
+            markers.append({**head, "id": 2 * i + 1, "type": 9, "pose": top, "scale": {"x": 0.0, "y": 0.0, "z": 0.6},
+                            "color": {"r": r, "g": g, "b": b, "a": 1.0}, "text": text})
+        t = int(stamp_ns if log_time is None else log_time)
+        self._write(f"{topic}/markers", "visualization_msgs/msg/MarkerArray", {"markers": markers}, stamp_ns, log_time)
+        if not scene_update:
+            return
+        if self._scene_schema is None:
+            self._scene_schema = self._w._writer.register_schema(
+                name="foxglove.SceneUpdate", encoding="jsonschema", data=json.dumps(SCENE_UPDATE_SCHEMA).encode())
+        channel = self._json_channels.get(f"{topic}/scene")
+        if channel is None:
+            channel = self._w._writer.register_channel(topic=f"{topic}/scene", message_encoding="json",
+                                                       schema_id=self._scene_schema)
+            self._json_channels[f"{topic}/scene"] = channel
+        self._w._writer.add_message(channel_id=channel, log_time=t, publish_time=t,
+                                    data=json.dumps({"deletions": [], "entities": entities}).encode())
+
     def _write(self, topic: str, schema: str, msg: dict, stamp_ns: int, log_time: int | None) -> None:
         t = int(stamp_ns if log_time is None else log_time)
         self._w.write_message(topic, self._schemas[schema], msg, log_time=t, publish_time=t)
@@ -176,7 +316,9 @@ def _constant(mats: list[np.ndarray], atol: float = 1e-9) -> bool:
 
 def export_infos_to_mcap(infos: str | os.PathLike, out: str | os.PathLike, data_root: str | os.PathLike | None = None,
                          cameras: Sequence[str] | None = None, scenes: Sequence[str] | None = None,
-                         start_time: float = 1.0, scene_gap: float = 10.0, compression: str = "zstd") -> dict:
+                         start_time: float = 1.0, scene_gap: float = 10.0, compression: str = "zstd",
+                         predictions: Sequence[dict] | None = None, score_thr: float = 0.3,
+                         class_names: Sequence[str] | None = None, scene_update: bool = True) -> dict:
     """Write the samples of an info file as one ROS 2 MCAP (see the module docstring for the layout).
 
     Args:
@@ -188,6 +330,13 @@ def export_infos_to_mcap(infos: str | os.PathLike, out: str | os.PathLike, data_
         start_time: stamp (s) of the first scene's first sample.
         scene_gap: seconds between the end of one scene and the start of the next.
         compression: chunk compression.
+        predictions: optional detections (``test.py --out``'s ``predictions``: per sample ``sample_token``,
+            ``boxes_3d`` (M, >= 7) in the lidar frame, ``scores_3d``, ``labels_3d``), written with a score of at
+            least ``score_thr`` on ``/pred/boxes/scene`` + ``/pred/boxes/markers`` at their samples' lidar stamps.
+        class_names: the names ``labels_3d`` index (default: the info file's ``metainfo.classes``).
+        scene_update: write the ``foxglove.SceneUpdate`` channels (JSON) beside the MarkerArrays (CDR); False
+            keeps the file pure ROS 2.
+        The ground truth (``annos``), where present, goes to ``/gt/boxes/scene`` + ``/gt/boxes/markers``.
     Returns:
         ``{"samples", "scenes", "topics", "time_offsets" {scene: seconds added to its timestamps}, "path"}``.
     """
@@ -226,6 +375,19 @@ def export_infos_to_mcap(infos: str | os.PathLike, out: str | os.PathLike, data_
         t_next = max(ts) + offsets[sc] + float(scene_gap)
     ns = lambda sec: int(round(sec * 1e9))  # noqa: E731
     t0 = ns(start_time)
+    classes = list(meta.get("classes") or []) if class_names is None else list(class_names)
+    preds = {}
+    for i, p in enumerate(predictions or ()):
+        if not isinstance(p, dict) or "sample_token" not in p or "boxes_3d" not in p:
+            raise DataError(f"export_infos_to_mcap: prediction {i} needs sample_token and boxes_3d (the "
+                            f"predictions of test.py --out), it has {sorted(p) if isinstance(p, dict) else p!r}")
+        preds[str(p["sample_token"])] = p
+    if predictions is not None:
+        unknown = sorted(set(preds) - {str(s["token"]) for s in chosen})
+        if unknown:
+            raise DataError(f"export_infos_to_mcap: {len(unknown)} predictions are for samples not exported from "
+                            f"{infos} (e.g. {unknown[:3]}): use the info file the predictions were made on")
+    wrote_gt = False
     with Ros2McapWriter(out, compression=compression) as w:
         statics = [(EGO_FRAME, LIDAR_FRAME, l2e[0])] if static_lidar else []
         statics += [(EGO_FRAME, c, f64(chosen[0]["cameras"][c]["cam2ego"])) for c in cams if static_cam[c]]
@@ -243,6 +405,22 @@ def export_infos_to_mcap(infos: str | os.PathLike, out: str | os.PathLike, data_
                 raise DataError(f"export_infos_to_mcap: {lp} has {size} bytes, not a multiple of {4 * nf}")
             pts = np.fromfile(lp, dtype="<f4").reshape(-1, nf)
             w.pointcloud(f"/{LIDAR_FRAME}/points", t_l, LIDAR_FRAME, pts, meta["point_features"])
+            a = s.get("annos")
+            if a is not None:
+                names = list(a["gt_names"])
+                known = [n in classes for n in names]
+                gt = f64(a["gt_boxes"]).reshape(-1, 7)[known]
+                w.boxes("/gt/boxes", t_l, LIDAR_FRAME, gt, [classes.index(n) for n, k in zip(names, known) if k],
+                        classes, scene_update=scene_update)
+                wrote_gt = True
+            p = preds.get(str(s["token"]))
+            if p is not None:
+                scores = f64(p.get("scores_3d", np.ones(len(p["boxes_3d"])))).reshape(-1)
+                keep = scores >= score_thr
+                boxes = f64(p["boxes_3d"]).reshape(len(scores), -1)[keep]
+                w.boxes("/pred/boxes", t_l, LIDAR_FRAME, boxes,
+                        np.asarray(p["labels_3d"], np.int64).reshape(-1)[keep], classes, scores=scores[keep],
+                        scene_update=scene_update)
             for c in cams:
                 cam = s["cameras"][c]
                 t_c = ns(cam["timestamp"] + off)
@@ -256,6 +434,9 @@ def export_infos_to_mcap(infos: str | os.PathLike, out: str | os.PathLike, data_
                 data = Path(ip).read_bytes()
                 w.compressed_image(f"/{c}/image/compressed", t_c, c, data, _image_format(data, str(ip)))
                 w.camera_info(f"/{c}/camera_info", t_c, c, f64(cam["cam_intrinsic"]), cam["width"], cam["height"])
+    kinds = ("scene", "markers") if scene_update else ("markers",)
+    boxes_topics = [f"/{w_}/boxes/{k}" for w_, on in (("gt", wrote_gt), ("pred", bool(preds))) if on for k in kinds]
     return {"samples": len(chosen), "scenes": order, "time_offsets": offsets, "path": str(out),
             "topics": [f"/{LIDAR_FRAME}/points"] + [t for c in cams for t in (f"/{c}/image/compressed",
-                                                                               f"/{c}/camera_info")] + ["/tf"]}
+                                                                               f"/{c}/camera_info")] + ["/tf"]
+            + boxes_topics}

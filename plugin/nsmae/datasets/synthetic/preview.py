@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nsmae.fileio import atomic_open
-from nsmae.structures import CLASSES, MAP_LAYERS
+from nsmae.structures import CLASS_COLOURS, CLASSES, MAP_LAYERS
 
 __all__ = ["preview_frame", "main"]
 
@@ -25,11 +25,7 @@ _LAYER_COLOURS = {  # BGR
     "drivable_area": (90, 90, 90), "ped_crossing": (200, 120, 230), "walkway": (60, 150, 200),
     "stop_line": (60, 60, 255), "carpark_area": (120, 160, 90), "divider": (0, 220, 255),
 }
-_CLASS_COLOURS = {  # BGR
-    "car": (255, 160, 40), "truck": (40, 120, 255), "construction_vehicle": (0, 200, 255), "bus": (200, 60, 200),
-    "trailer": (150, 110, 60), "barrier": (220, 220, 220), "motorcycle": (80, 255, 80), "bicycle": (0, 255, 180),
-    "pedestrian": (60, 60, 255), "traffic_cone": (0, 140, 255),
-}
+_CLASS_COLOURS = {name: rgb[::-1] for name, rgb in CLASS_COLOURS.items()}  # BGR, for OpenCV
 
 
 def preview_frame(root, info: dict, bev_range: float = 50.0, bev_px: int = 640, sweeps: int = 0) -> np.ndarray:
