@@ -1,8 +1,12 @@
-"""Look at one sample of an info file: camera images with the lidar projected (coloured by depth) and the
+"""Look at one sample of a dataset: camera images with the lidar projected (coloured by depth) and the
 3D boxes drawn in, and a bird's-eye view with the points, the boxes (with heading) and the map layers.
 
     python data_tools/visualize_dataset.py --infos data/synthetic/infos_val.json --index 0 --out panel.png \
         [--data-root DIR] [--max-sweeps 0] [--bev-range 60]
+    python data_tools/visualize_dataset.py --config my_log.py [--split val] --index 0 --out panel.png
+
+``--config`` previews the dataset of any config (an info dataset, an MCAP log through ``McapDataset``, ...):
+its loading steps only, no augmentation.
 
 ``--data-root`` defaults to the folder of the info file. Everything is drawn
 from what the dataset and pipeline produce (no augmentation), so the picture
@@ -24,10 +28,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 
+from nsmae import register_all_modules  # noqa: E402
+from nsmae.apis import config_context  # noqa: E402
+from nsmae.config import Config  # noqa: E402
 from nsmae.datasets import MultiModalDataset  # noqa: E402
 from nsmae.errors import NsmaeError  # noqa: E402
 from nsmae.fileio import atomic_open  # noqa: E402
 from nsmae.pipelines import project_to_images  # noqa: E402
+from nsmae.registry import DATASETS  # noqa: E402
 from nsmae.structures import CLASSES, MAP_LAYERS, box_corners  # noqa: E402
 from nsmae.visualization.detections import _EDGES, _LAYER_COLOURS  # noqa: E402
 
@@ -87,7 +95,7 @@ def draw_bev(ax, item: dict, boxes: np.ndarray, labels: np.ndarray, extent: floa
                       angles="xy", scale_units="xy", scale=1.0, width=0.003)
     # the camera rig: each optical axis as an arrow from the camera centre
     arrow = extent / 10
-    for n in range(len(item["cam_names"])):
+    for n in range(len(item.get("cam_names", ()))):
         c2l = np.asarray(item["cam2lidar"][n], np.float64)
         o, z = c2l[:2, 3], c2l[:2, 2]
         ax.annotate("", xy=o + arrow * z, xytext=o, arrowprops=dict(arrowstyle="->", color="black", lw=0.8))
@@ -100,15 +108,24 @@ def draw_bev(ax, item: dict, boxes: np.ndarray, labels: np.ndarray, extent: floa
     ax.set_aspect("equal")
     ax.set_xlabel("lidar x [m]")
     ax.set_ylabel("lidar y [m]")
-    ax.legend(loc="upper right", fontsize=6, framealpha=0.7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=6, framealpha=0.7)
     ax.set_title(f"BEV: {len(pts)} points, {len(boxes)} boxes" + (", map" if "gt_masks_bev" in item else "")
                  + "; arrows: camera optical axes", fontsize=9)
 
 
 def render(item: dict, out: Path, extent: float, title: str) -> None:
-    n = len(item["cam_names"])
+    n = len(item.get("cam_names", ()))
     boxes = item.get("gt_bboxes_3d", np.zeros((0, 9), np.float32)).astype(np.float64)
     labels = item.get("gt_labels_3d", np.zeros(0, np.int64))
+    if n == 0:  # lidar only: the BEV alone
+        fig = plt.figure(figsize=(8.0, 8.6))
+        draw_bev(fig.add_subplot(1, 1, 1), item, boxes, labels, extent)
+        fig.suptitle(title, fontsize=10)
+        with atomic_open(out, "wb") as f:
+            fig.savefig(f, format="png", dpi=150)
+        plt.close(fig)
+        return
     cols = min(3, max(1, n))
     rows = max(1, math.ceil(n / cols))
     h, w = item["img"][0].shape[:2] if n else (1, 1)
@@ -135,25 +152,47 @@ def render(item: dict, out: Path, extent: float, title: str) -> None:
     plt.close(fig)
 
 
+def _config_dataset(path: str, split: str, load: list):
+    """The config's ``<split>_dataloader`` dataset with only loading steps (McapDataset items come loaded)."""
+    cfg = Config.fromfile(path)
+    key = f"{split}_dataloader"
+    if cfg.get(key) is None:
+        raise NsmaeError(f"{path}: the config has no {key}")
+    ds_cfg = dict(cfg[key]["dataset"])
+    while "dataset" in ds_cfg and "pipeline" not in ds_cfg:  # dataset wrappers (CBGS)
+        ds_cfg = dict(ds_cfg["dataset"])
+    ds_cfg["pipeline"] = load if ds_cfg.get("type") == "MultiModalDataset" else []
+    ds_cfg.setdefault("test_mode", True)
+    return DATASETS.build(ds_cfg, path=f"{key}.dataset", context=config_context(cfg))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--infos", required=True, help="info file (docs/dataset_format.md)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--infos", help="info file (docs/dataset_format.md)")
+    src.add_argument("--config", help="a config whose dataset to preview (any dataset type, MCAP included)")
+    ap.add_argument("--split", default="val", choices=["train", "val", "test"], help="the config's dataloader")
     ap.add_argument("--index", type=int, default=0, help="sample index in the file")
     ap.add_argument("--out", required=True, help="PNG to write")
     ap.add_argument("--data-root", default=None, help="data root (default: the info file's folder)")
     ap.add_argument("--max-sweeps", type=int, default=0, help="previous sweeps to draw with the keyframe")
     ap.add_argument("--bev-range", type=float, default=60.0, help="half-width of the BEV view in metres")
     args = ap.parse_args(argv)
-    infos = Path(args.infos).resolve()
-    root = Path(args.data_root) if args.data_root else infos.parent
+    load = [dict(type="LoadMultiViewImages"), dict(type="LoadPoints", time_lag=False),
+            dict(type="LoadMapMasks", geometry=None)]  # the file's own map grid
     try:
-        ds = MultiModalDataset(root, infos, test_mode=True, max_sweeps=args.max_sweeps, pipeline=[
-            dict(type="LoadMultiViewImages"), dict(type="LoadPoints", time_lag=False),
-            dict(type="LoadMapMasks", geometry=None)])  # the file's own map grid
+        if args.config:
+            ds = _config_dataset(args.config, args.split, load)
+        else:
+            infos = Path(args.infos).resolve()
+            root = Path(args.data_root) if args.data_root else infos.parent
+            ds = MultiModalDataset(root, infos, test_mode=True, max_sweeps=args.max_sweeps, pipeline=load)
+        if not 0 <= args.index < len(ds):
+            raise NsmaeError(f"--index {args.index} is out of range: the dataset has {len(ds)} samples")
         item = ds[args.index]
-        meta = ds.metainfo
-        title = (f"{meta['dataset']} {meta['split']} [{args.index}] token {item['sample_token']}  "
-                 f"scene {item['scene_token']} frame {item['frame_idx']}")
+        meta = getattr(ds, "metainfo", None) or {}
+        title = (f"{meta.get('dataset', type(ds).__name__)} {meta.get('split', args.split)} [{args.index}] token "
+                 f"{item.get('sample_token')}  scene {item.get('scene_token')} frame {item.get('frame_idx')}")
         render(item, Path(args.out), args.bev_range, title)
     except NsmaeError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -163,4 +202,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    register_all_modules()
     sys.exit(main())
