@@ -85,7 +85,7 @@ def _pattern(i, cam):
     return np.stack([(xx * 7 + i * 13) % 256, (yy * 11 + cam * 50) % 256, (xx + yy + i) % 256], 2).astype(np.uint8)
 
 
-def _scene(path, ros2_file, h, n=6, cam_b_upto=4, speed=10.0, corrupt_at=None):
+def _scene(path, ros2_file, h, n=6, cam_b_upto=4, speed=10.0, corrupt_at=None, wrong_info_at=None):
     """10 Hz lidar on a car at ``speed`` m/s along x; CAM_A (PNG, +10 ms, plus a stray frame at +60 ms, logged
     50 ms late) and CAM_B (raw rgb8, +30 ms, only for the first ``cam_b_upto`` sweeps)."""
     f = ros2_file(path, chunk_size=4096)
@@ -108,7 +108,7 @@ def _scene(path, ros2_file, h, n=6, cam_b_upto=4, speed=10.0, corrupt_at=None):
         f.compressed("/cam_a/image/compressed", t + 6 * 10 ** 7, "cam_a_optical",
                      cv2.imencode(".png", np.zeros((H, W, 3), np.uint8))[1].tobytes(), "png",
                      log_time=t + 11 * 10 ** 7)
-        f.camera_info("/cam_a/camera_info", ta, "cam_a_optical", K, W, H)
+        f.camera_info("/cam_a/camera_info", ta, "cam_a_optical", K, W + 8 * (i == wrong_info_at), H)
         if i < cam_b_upto:
             tb = t + 3 * 10 ** 7
             f.raw_image("/cam_b/image_raw", tb, "cam_b_optical", _pattern(i, 1).tobytes(), "rgb8", W, H, 3 * W)
@@ -258,3 +258,16 @@ def test_several_files_are_several_scenes(tmp_path, ros2_file, ros2_helpers):
     assert toks == ["a_000000", "a_000002", "b_000000"] and a.exists() and b.exists()
     # intensity is 1, 2, 3 plus the sweep number; the third point is at (0, 0, 0): no return, dropped
     np.testing.assert_array_equal(ds.get_data_info(1)["points"][:, 3], [3.0, 4.0])
+
+
+def test_camera_info_of_every_frame_is_checked_when_indexing(tmp_path, ros2_file, ros2_helpers, caplog):
+    """A later frame's camera info that does not fit its image is reported at start (refused, or skipped and
+    counted), never mid-epoch."""
+    p = _scene(tmp_path / "drive.mcap", ros2_file, ros2_helpers, wrong_info_at=3)
+    good = len(_ds(_scene(tmp_path / "ok.mcap", ros2_file, ros2_helpers)))
+    with pytest.raises(DataError, match=rf"bad_frames='skip'.*camera CAM_A info.*it is for {W + 8}x{H} \(W x H\) "
+                                        rf"but the image on '/cam_a/image/compressed' is {W}x{H}"):
+        _ds(p)
+    ds = _ds(p, bad_frames="skip")
+    assert len(ds) == good - 1 and ds.skipped["camera calibration"]["count"] == 1
+    assert all(ds[i]["img"].shape[1:3] == (H, W) for i in range(len(ds)))  # every kept sample loads

@@ -266,6 +266,26 @@ def _nearest(sorted_times: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray,
     return pick, np.minimum(dl, dr)
 
 
+def _image_size(msg) -> tuple[int, int] | None:
+    """(W, H) of an image message without decoding its pixels: raw images say it, PNG / JPEG headers hold it."""
+    if not msg.compressed:
+        return int(msg.width), int(msg.height)
+    data = bytes(msg.data[:65536])
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] == b"\xff\xd8":  # JPEG: the first start-of-frame segment
+        i = 2
+        while i + 9 < len(data):
+            if data[i] != 0xFF:
+                i += 1
+                continue
+            marker = data[i + 1]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+            i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None
+
+
 @DATASETS.register_module()
 class McapDataset(Dataset):
     """Samples of MCAP files (ROS 1, ROS 2 or Foxglove schemas) through a TRANSFORMS pipeline.
@@ -301,6 +321,9 @@ class McapDataset(Dataset):
         scene_tokens: one scene token per file (default: the file stems).
         geometry: the config's :class:`~nsmae.structures.Geometry`, handed down to each pipeline step that
             takes it (range filter, voxelisation, depth targets).
+        bad_frames: what to do, when the file is indexed, with samples whose camera info has invalid intrinsics or
+            does not fit the image size: ``'refuse'`` (one error naming each) or ``'skip'`` (drop and count them
+            in :attr:`skipped`).
     Raises:
         ConfigError for a malformed config; DataError naming the file for a missing topic (listing the topics
         that exist), a topic of the wrong type, a missing frame (listing the frames) or a missing TF path (naming
@@ -315,10 +338,13 @@ class McapDataset(Dataset):
                  load_interval: int = 1, max_sweeps: int = 0, to_float32: bool = True,
                  index_cache: str | os.PathLike | None = "beside", chunk_cache_mb: float = 256.0,
                  test_mode: bool = True, scene_tokens: Sequence[str] | None = None,
-                 geometry: Geometry | Mapping | None = None):
+                 geometry: Geometry | Mapping | None = None, bad_frames: str = "refuse"):
         if not test_mode:
             raise ConfigError("McapDataset: test_mode=False asks for labels, but MCAP logs carry no 3D box labels; "
                               "use test_mode=True (pre-training, inference) or convert and label the data")
+        if bad_frames not in ("refuse", "skip"):
+            raise ConfigError(f"McapDataset: bad_frames must be 'refuse' or 'skip', got {bad_frames!r}")
+        self.bad_frames = bad_frames
         if time_source not in ("header", "log"):
             raise ConfigError(f"McapDataset: time_source must be 'header' or 'log', got {time_source!r}")
         if int(load_interval) < 1:
@@ -355,6 +381,7 @@ class McapDataset(Dataset):
         self._features: dict[tuple, list[str]] = {}
         self._select()
         self._check_frames()
+        self._check_cameras()
         self.metainfo = {
             "version": "1.0", "dataset": "mcap", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
             "point_features": self.point_features, "intensity_range": list(self.lidar.intensity_range),
@@ -452,6 +479,60 @@ class McapDataset(Dataset):
                     p = int(f.cam_pos[c][0])
                     frame = f.decoder(p).image(f.index.read(p)).frame_id
                 tree.check_path(lidar_frame, frame, f"camera {cam.name} optical frame -> lidar frame")
+
+    def _check_cameras(self) -> None:
+        """Every camera info a sample uses, before training: finite intrinsics with positive focal lengths, and
+        the size of the images it describes (the first image of each distinct info size, per file and camera).
+
+        A bad sample is refused (``bad_frames='refuse'``: one error naming every bad file, camera and log time) or
+        dropped and counted (``'skip'``: :attr:`skipped`, a warning), so it never surfaces mid-epoch.
+        """
+        bad = np.zeros(len(self), bool)
+        problems: list[str] = []
+        for c, cam in enumerate(self.cameras):
+            if cam.cam_intrinsic is not None or cam.info_topic is None:
+                continue
+            for fi, f in enumerate(self._files):
+                rows = np.nonzero(self._s_file == fi)[0]
+                if not len(rows):
+                    continue
+                infos = self._s_info[rows, c]
+                checked_sizes: set[tuple[int, int]] = set()
+                for p in np.unique(infos):
+                    info = f.decoder(int(p)).camera_info(f.index.read(int(p)))
+                    k = info.K if cam.intrinsic == "K" else info.P[:, :3]
+                    at = rows[infos == p]
+                    where = (f"{f.path}: camera {cam.name} info on {cam.info_topic!r} (log time "
+                             f"{int(f.index.msg_log_time[int(p)])}, {len(at)} samples)")
+                    if not (np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0):
+                        problems.append(f"{where}: invalid intrinsics {np.asarray(k).round(3).tolist()}")
+                        bad[at] = True
+                        continue
+                    size = (int(info.width), int(info.height))
+                    if size == (0, 0) or size in checked_sizes:
+                        continue
+                    checked_sizes.add(size)
+                    ipos = int(self._s_cam[at[0], c])
+                    msg = f.decoder(ipos).image(f.index.read(ipos))
+                    got = _image_size(msg)
+                    if got is not None and got != size:
+                        problems.append(f"{where}: it is for {size[0]}x{size[1]} (W x H) but the image on "
+                                        f"{cam.image_topic!r} is {got[0]}x{got[1]}")
+                        bad[at] = True
+        if not problems:
+            return
+        if self.bad_frames == "refuse":
+            raise DataError("McapDataset: camera calibration does not fit its images (bad_frames='skip' drops "
+                            "these samples instead): " + "; ".join(problems))
+        keep = ~bad
+        self.skipped["camera calibration"] = {"count": int(bad.sum()), "problems": problems}
+        self._s_file, self._s_rank = self._s_file[keep], self._s_rank[keep]
+        self._s_cam, self._s_info = self._s_cam[keep], self._s_info[keep]
+        logger.warning("McapDataset: skipped %d samples whose camera calibration does not fit: %s", int(bad.sum()),
+                       "; ".join(problems))
+        if len(self) == 0:
+            raise DataError("McapDataset: no sample left after dropping those with bad camera calibration: "
+                            + "; ".join(problems))
 
     def _feature_fields(self, cloud, where: str) -> list[str]:
         key = tuple(cloud.field_names())
