@@ -49,3 +49,7 @@ def test_train_cfg_errors_name_the_conflict(tmp_path, write_toy_config):
     runner = Runner(cfg)
     runner.train()  # max_iters alone: an iteration-based run
     assert runner.iter == 4 and not runner.by_epoch
+    # epochs are counted alike everywhere: the validations inside epoch 1 say epoch 1, as its train lines do
+    (log,) = (tmp_path / "w2").glob("*.log.json")
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    assert {r["epoch"] for r in recs if r["mode"] == "val"} == {r["epoch"] for r in recs if r["mode"] == "train"} == {1}

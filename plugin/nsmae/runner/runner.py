@@ -644,7 +644,7 @@ class Runner:
     def _validate_and_track(self) -> dict[str, float]:
         self.call_hook("before_val")
         metrics, _ = self.evaluate(self.val_loader, self.evaluators)
-        self.logger.scalars("val", self.iter, metrics, epoch=self.epoch)
+        self.logger.scalars("val", self.iter, metrics, epoch=self._epoch_label())
         self.logger.info(self._val_summary(metrics))
         self.call_hook("after_val", metrics)
         if metrics:
@@ -656,6 +656,11 @@ class Runner:
     HEADLINE = ("mAP", "NDS", "mIoU", "per/RMSE", "per/AbsRel", "bev/RMSE", "per/PSNR", "Car_3D_moderate",
                 "loss", "r2")
 
+    def _epoch_label(self) -> int:
+        """The 1-based epoch the bar and the train lines show: the one just finished at an epoch boundary, else
+        the one in progress (so a validation inside an epoch is not labelled with the previous one)."""
+        return self.epoch if (self.inner_iter == 0 and self.epoch > 0) else self.epoch + 1
+
     def _val_summary(self, metrics: Mapping[str, Any]) -> str:
         """``val epoch E: mAP 0.3120  NDS 0.3290 ... (+K more in <json>)``: headline metrics only."""
         picks = list(dict.fromkeys(k for k in (self.save_best, (self.early_stopping or {}).get("monitor"),
@@ -663,7 +668,7 @@ class Runner:
         if not picks:
             picks = list(metrics)[:6]
         rest = len(metrics) - len(picks)
-        where = f"epoch {self.epoch}" if self.by_epoch else f"iter {self.iter}"
+        where = f"epoch {self._epoch_label()}" if self.by_epoch else f"iter {self.iter}"
         body = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in
                          ((k, metrics[k]) for k in picks))
         more = f"  (+{rest} more in {self.logger.json_file.name})" if rest and hasattr(self.logger, "json_file") \
