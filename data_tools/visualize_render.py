@@ -10,6 +10,9 @@ Builds the config's NSMAEPretrainer, loads CKPT (strict: every key must fit), re
 - ``render_bev.png``: BEV depth rendered vs target, as height (occupancy) maps, and the lidar from above;
 - ``rays.png``: sigma(t), T(t) and T(t) sigma(t) along a few rays with a lidar target.
 
+``--out-mcap renders.mcap [--indices 0 1 2]`` also writes the rendered colour and depth of those samples as ROS 2
+image topics at their lidar stamps, to look at in Foxglove beside the log (:func:`nsmae.apis.render_to_mcap`).
+
 ``--mask-ratio`` overrides the image masker's ratio (e.g. 0.8 as in the paper's Fig. 4 (b)); ``--no-mask``
 renders the clean inputs. The loading and rendering live in :mod:`nsmae.apis.inference`, the plotting in
 :mod:`nsmae.visualization.render`.
@@ -38,11 +41,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rays", type=int, default=4, help="rays drawn in rays.png")
     ap.add_argument("--seed", type=int, default=0, help="seed of the masks")
     ap.add_argument("--device", default="cpu", help="torch device")
+    ap.add_argument("--out-mcap", default=None, metavar="MCAP", help="also write the renders of --indices as ROS 2 "
+                    "image topics (/render/<CAM>/color|depth/compressed, /render/bev_depth/compressed)")
+    ap.add_argument("--indices", type=int, nargs="+", default=None, help="samples for --out-mcap (default: --index)")
     args = ap.parse_args(argv)
 
-    from nsmae.apis import visualize_render
+    from nsmae.apis import load_pretrainer, render_to_mcap, visualize_render
 
     try:
+        if args.out_mcap:
+            model, cfg = load_pretrainer(args.config, args.checkpoint, args.cfg_options, args.device)
+            r = render_to_mcap(model, cfg, args.out_mcap, args.indices or [args.index], split=args.split,
+                               mask=not args.no_mask, seed=args.seed)
+            print(f"wrote the renders of {r['samples']} samples to {r['path']}: {', '.join(r['topics'])}")
         written = visualize_render(args.config, args.checkpoint, args.out, index=args.index, split=args.split,
                                    cfg_options=args.cfg_options, mask_ratio=args.mask_ratio, mask=not args.no_mask,
                                    num_rays=args.rays, seed=args.seed, device=args.device)

@@ -10,10 +10,12 @@ from nsmae.apis.inference import (
     load_model,
     load_pretrainer,
     load_sample_batch,
+    render_to_mcap,
     visualize_render,
 )
 from nsmae.apis.metadata import compare_inputs, input_metadata
 
 __all__ = ["config_context", "build_model", "build_dataset", "build_metrics", "check_classes", "input_metadata",
            "compare_inputs"]
-__all__ += ["load_config", "load_model", "load_pretrainer", "load_sample_batch", "collect_render", "visualize_render"]
+__all__ += ["load_config", "load_model", "load_pretrainer", "load_sample_batch", "collect_render", "visualize_render",
+            "render_to_mcap"]

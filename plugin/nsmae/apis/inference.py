@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -25,6 +26,7 @@ from nsmae import register_all_modules
 from nsmae.apis.builders import build_dataset, build_model
 from nsmae.config import Config, parse_cfg_options
 from nsmae.datasets.collate import build_collate
+from nsmae.datasets.mcap import Ros2McapWriter
 from nsmae.errors import ConfigError, DataError
 from nsmae.models.maskers.base import check_ratio
 from nsmae.models.pretrainers.nsmae import NSMAEPretrainer
@@ -300,3 +302,57 @@ def visualize_render(
     if not written:
         raise DataError("visualize_render: the model renders neither a perspective nor a BEV view")
     return written
+
+
+def _png(rgb01: np.ndarray) -> bytes:
+    img = np.ascontiguousarray((np.clip(rgb01, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)[..., ::-1])  # BGR
+    ok, data = cv2.imencode(".png", img)
+    if not ok:
+        raise DataError("render_to_mcap: PNG encoding failed")
+    return data.tobytes()
+
+
+def _depth_png(depth: np.ndarray, max_depth: float) -> bytes:
+    """A depth map (m) as a turbo-coloured PNG, near = blue, ``max_depth`` and beyond = red."""
+    scaled = np.clip(np.nan_to_num(depth, nan=0.0) / max(max_depth, 1e-6), 0.0, 1.0)
+    bgr = cv2.applyColorMap((scaled * 255.0 + 0.5).astype(np.uint8), cv2.COLORMAP_TURBO)
+    ok, data = cv2.imencode(".png", bgr)
+    if not ok:
+        raise DataError("render_to_mcap: PNG encoding failed")
+    return data.tobytes()
+
+
+def render_to_mcap(model: NSMAEPretrainer, cfg: Config, out: str | os.PathLike, indices: Sequence[int],
+                   split: str = "val", mask: bool = True, seed: int = 0) -> dict:
+    """Write what ``model`` renders for dataset items ``indices`` as ROS 2 image topics, for Foxglove.
+
+    Per camera ``/render/<CAM>/color/compressed`` (rendered colour) and ``/render/<CAM>/depth/compressed``
+    (rendered perspective depth, turbo-coloured up to the depth bins' far end), and ``/render/bev_depth/compressed``
+    (BEV depth below the top of the range), PNG ``sensor_msgs/CompressedImage`` at each sample's lidar stamp (its
+    index in seconds where the dataset has none), frame = the camera name (``LIDAR_TOP`` for BEV). Returns
+    ``{"samples", "topics", "path"}``.
+    """
+    topics: set[str] = set()
+    with Ros2McapWriter(out) as w:
+        for n, index in enumerate(indices):
+            batch = load_sample_batch(cfg, int(index), split)
+            rec = collect_render(model, batch, mask=mask, seed=seed + n)
+            stamp = float(batch["timestamp"][0]) if "timestamp" in batch else float(index)
+            t = int(round(max(stamp, 0.0) * 1e9)) or int(index + 1) * 10 ** 9
+            if "color_pred" in rec:
+                far = float(rec["dbound"][1])
+                for c, cam in enumerate(rec["cam_names"]):
+                    for kind, data in (("color", _png(rec["color_pred"][c])),
+                                       ("depth", _depth_png(rec["depth_pred"][c], far))):
+                        topic = f"/render/{cam}/{kind}/compressed"
+                        w.compressed_image(topic, t, str(cam), data, "png")
+                        topics.add(topic)
+            if "bev_depth_pred" in rec:
+                pcr = rec["point_cloud_range"]
+                # rows along y with y up, as one looks at a map
+                w.compressed_image("/render/bev_depth/compressed", t, "LIDAR_TOP",
+                                   _depth_png(rec["bev_depth_pred"][::-1], float(pcr[5] - pcr[2])), "png")
+                topics.add("/render/bev_depth/compressed")
+    if not topics:
+        raise DataError("render_to_mcap: the model renders neither a perspective nor a BEV view")
+    return {"samples": len(indices), "topics": sorted(topics), "path": str(out)}

@@ -81,3 +81,24 @@ def test_predictions_for_other_samples_are_refused(synthetic_root, tmp_path):
     with pytest.raises(DataError, match="not exported from"):
         export_infos_to_mcap(synthetic_root / "infos_train.json", tmp_path / "x.mcap",
                              predictions=[{"sample_token": "nope", "boxes_3d": [], "scores_3d": [], "labels_3d": []}])
+
+
+def test_renders_as_image_topics(tiny_pretrain_cfg, tmp_path):
+    import cv2
+    import torch
+    from mcap_ros2.decoder import DecoderFactory
+
+    from nsmae.apis import build_model, render_to_mcap
+
+    torch.manual_seed(0)
+    model = build_model(tiny_pretrain_cfg).eval()
+    r = render_to_mcap(model, tiny_pretrain_cfg, tmp_path / "renders.mcap", [0, 1], split="train")
+    assert "/render/bev_depth/compressed" in r["topics"] and any(t.endswith("/color/compressed") for t in r["topics"])
+    with open(r["path"], "rb") as f:
+        msgs = [(c.topic, m) for _, c, _, m in make_reader(f, decoder_factories=[DecoderFactory()])
+                .iter_decoded_messages()]
+    colour = [m for t, m in msgs if t.endswith("/color/compressed")]
+    img = cv2.imdecode(np.frombuffer(bytes(colour[0].data), np.uint8), cv2.IMREAD_COLOR)
+    assert colour[0].format == "png" and img.shape == (16, 44, 3)  # the 16 x 44 perspective render grid
+    bev = [m for t, m in msgs if t == "/render/bev_depth/compressed"]
+    assert len(bev) == 2 and cv2.imdecode(np.frombuffer(bytes(bev[0].data), np.uint8), 1).shape[:2] == (64, 64)
