@@ -53,3 +53,15 @@ def test_train_cfg_errors_name_the_conflict(tmp_path, write_toy_config):
     (log,) = (tmp_path / "w2").glob("*.log.json")
     recs = [json.loads(x) for x in log.read_text().splitlines()]
     assert {r["epoch"] for r in recs if r["mode"] == "val"} == {r["epoch"] for r in recs if r["mode"] == "train"} == {1}
+
+
+def test_a_config_inside_its_work_dir_is_never_overwritten(tmp_path, write_toy_config):
+    work = tmp_path / "w"
+    work.mkdir()
+    path = write_toy_config("toy.py", directory=work, train_cfg=dict(by_epoch=True, max_epochs=1))
+    before = path.read_text()
+    cfg = Config.fromfile(str(path))
+    cfg.work_dir = str(work)
+    Runner(cfg).train()
+    assert path.read_text() == before  # the flattened copy goes beside it
+    assert Config.fromfile(str(work / "toy.merged.py")).train_cfg == {"by_epoch": True, "max_epochs": 1}

@@ -414,7 +414,12 @@ class Runner:
         seed_everything(self.seed + self.rank, self.deterministic)
         cfg_name = Path(self.cfg.filename).stem if self.cfg.filename else "config"
         if dist.is_main_process():
-            self.cfg.dump(self.work_dir / f"{cfg_name}.py")
+            dump = self.work_dir / f"{cfg_name}.py"
+            if self.cfg.filename and dump.resolve() == Path(self.cfg.filename).resolve():
+                # The config lives in its own work dir: never replace the user's file (and whatever bases it)
+                # with the flattened copy.
+                dump = self.work_dir / f"{cfg_name}.merged.py"
+            self.cfg.dump(dump)
         self._train_setup()
         self.logger.info(
             f"training {type(self.model).__name__} on {self.device} x{self.world_size}: "
