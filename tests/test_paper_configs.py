@@ -75,7 +75,8 @@ def _paper_configs() -> list[Path]:
         if "_base_" in p.relative_to(CONFIGS).parts:
             continue
         ds = (_load(str(p)).get("train_dataloader") or {}).get("dataset") or {}
-        if ds and ds.get("data_root") != "data/synthetic":
+        # robot-log configs (McapDataset) are not the paper's: tests/datasets/mcap/test_own_recording.py runs them
+        if ds and ds.get("data_root") != "data/synthetic" and ds.get("type") != "McapDataset":
             out.append(p)
     return out
 

@@ -140,12 +140,13 @@ SHAPES = {
 
 
 def test_camera_only_outputs_camera_keys_and_its_bev(tiny, batch):
-    model = _build(_parts(tiny, "img_backbone", "img_neck", "view_transform"))
+    vt = dict(copy.deepcopy(tiny.model.embedding.view_transform), depth_input=False)  # camera only: no lidar depth
+    model = _build(_parts(tiny, "img_backbone", "img_neck", view_transform=vt))
     assert model.has_camera and not model.has_lidar
     camera_keys = ("sample_idx", "img", "cam_intrinsic", "cam2lidar", "img_aug_matrix", "lidar_aug_matrix")
     with torch.no_grad():
         out = model({k: batch[k] for k in camera_keys})  # no lidar keys needed
-    assert set(out) == CAMERA_KEYS | {"bev"}
+    assert set(out) == CAMERA_KEYS | {"img_feats", "bev"}
     for k in CAMERA_KEYS:
         assert tuple(out[k].shape) == SHAPES[k], k
     assert out["bev"] is out["e_img_bev"]  # no fuser, one branch: its map is the fused map
@@ -174,7 +175,7 @@ def test_lidar_only_outputs_lidar_keys_and_its_bev(tiny, batch):
 
 def test_camera_lidar_with_fuser_and_without(tiny, batch, fused):
     model, out = fused
-    assert set(out) == CAMERA_KEYS | LIDAR_KEYS | {"bev"}
+    assert set(out) == CAMERA_KEYS | LIDAR_KEYS | {"img_feats", "bev"}
     for k, shape in SHAPES.items():
         assert tuple(out[k].shape) == shape, k
     assert tuple(out["bev"].shape) == (B, 64, 64, 64)
@@ -209,7 +210,8 @@ def test_masked_inputs_as_keywords_are_used_and_the_batch_is_untouched(batch, fu
     _assert_same_batch(batch, ref)
 
     for k in full:
-        assert torch.equal(masked_img[k], swapped[k]), k
+        a, b = masked_img[k], swapped[k]
+        assert all(torch.equal(x, y) for x, y in zip(a, b)) if isinstance(a, list) else torch.equal(a, b), k
     # the zeroed camera changes sample 0's image embedding, nothing of sample 1, and nothing of the lidar branch
     assert not torch.allclose(masked_img["e_img_bev"][0], full["e_img_bev"][0])
     assert not torch.allclose(masked_img["e_per"][0, 1], full["e_per"][0, 1])
@@ -339,8 +341,11 @@ def test_paper_config_builds_with_matching_180x180_grids():
         "img_backbone": _swin_t_without_head(),
         # two levels: 1x1 on [finer; upsampled coarser] (192 + 256, 384 + 768 channels) and a 3x3 256 -> 256
         "img_neck": _conv_bn(192 + 256, 256, 1) + _conv_bn(384 + 768, 256, 1) + 2 * _conv_bn(256, 256, 3),
-        # depth net 1x1 256 -> 118 + 80 with bias; three 3x3 conv-BN-ReLU 80 -> 80 downsampling
-        "view_transform": 256 * 198 + 198 + 3 * _conv_bn(80, 80, 3),
+        # BEVFusion's DepthLSSTransform: the depth input's 1x1 1 -> 8, 5x5 8 -> 32, 5x5 32 -> 64 conv-BN-ReLUs; the
+        # depth net's 3x3 (256 + 64) -> 256, 3x3 256 -> 256 conv-BN-ReLUs and 1x1 256 -> 118 + 80 with bias; three
+        # 3x3 conv-BN-ReLU 80 -> 80 downsampling
+        "view_transform": _conv_bn(1, 8, 1) + _conv_bn(8, 32, 5) + _conv_bn(32, 64, 5) + _conv_bn(256 + 64, 256, 3)
+        + _conv_bn(256, 256, 3) + 256 * 198 + 198 + 3 * _conv_bn(80, 80, 3),
         "pts_voxel_encoder": 0,
         "pts_middle_encoder": _sparse_encoder(),
         "fuser": _conv_bn(80 + 256, 256, 3),
