@@ -139,6 +139,12 @@ class NSMAEPretrainer(nn.Module):
                         getattr(loss, "weight", "?"), self.targets[name].extra_repr())
         self.mask_in_eval = bool(mask_in_eval)
         self.frozen = self._freeze(list(freeze))
+        for prefix in self.not_pretrained():  # no loss reaches them: they take no optimiser step, and no export
+            for n, p in self.named_parameters():
+                if n.startswith(prefix):
+                    p.requires_grad_(False)
+            logger.info("NS-MAE: %s is not pre-trained (bev_input=%r) and not exported", prefix.rstrip("."),
+                        self.bev_input)
 
     # ------------------------------------------------------------------ freezing
     def _freeze(self, prefixes: list[str]) -> list[str]:
