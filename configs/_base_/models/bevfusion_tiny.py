@@ -49,11 +49,14 @@ decoder = dict(
                   layer_strides=[1, 2]),
     neck=dict(type="SECONDFPN", in_channels=[64, 128], out_channels=[64, 64], upsample_strides=[1, 2]),
 )
-# Three task groups by size (vehicles, road furniture, cycles and people) rather than CenterPoint's six
-# nuScenes groups: each group is a full set of separate heads on the 1 m map, so six groups made the heads
-# two thirds of a training step on the CPU (pillar CenterPoint, 1 thread: 2.8 s -> 1.6 s per batch of 4).
+# Four task groups rather than CenterPoint's six nuScenes groups: each group is a full set of separate heads on
+# the 1 m map, so six made the heads two thirds of a CPU training step (pillar CenterPoint, 1 thread: 2.8 s ->
+# 1.6 s per batch of 4 with three). The car has its own group: sharing the heatmap loss's normalisation with the
+# car, which outnumbers them 4 to 1, held trucks, buses and trailers back (tiny BEVFusion, val 120 at epoch 12:
+# truck AP 45.3, bus 31.1 with four groups; at epoch 20 with three: 21.9 and 4.9; docs/benchmarks.md).
 tasks = [
-    dict(class_names=["car", "truck", "construction_vehicle", "bus", "trailer"]),
+    dict(class_names=["car"]),
+    dict(class_names=["truck", "construction_vehicle", "bus", "trailer"]),
     dict(class_names=["barrier", "traffic_cone"]),
     dict(class_names=["motorcycle", "bicycle", "pedestrian"]),
 ]
