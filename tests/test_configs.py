@@ -11,6 +11,7 @@ import torch
 from nsmae import register_all_modules
 from nsmae.apis import build_dataset, build_metrics, build_model
 from nsmae.config import Config
+from nsmae.datasets.synthetic import SyntheticConfig
 from nsmae.registry import FUNCTIONS
 from nsmae.structures import Geometry
 
@@ -29,6 +30,8 @@ def test_config_builds_and_tiny_ones_step(path, synthetic_root, tmp_path):
     if "study" in path.relative_to(REPO / "configs").parts:  # a study description (data_tools/study.py)
         for key in ("pretrain_config", "finetune_config"):
             assert (REPO / cfg[key]).is_file(), f"{path}: {key} {cfg[key]} does not exist"
+        if cfg.get("dataset"):  # the generated dataset's spec, merged with its bases, is one the generator takes
+            SyntheticConfig(**{k: v for k, v in cfg.dataset.items() if k != "workers"})
         return
     on_embedded_data = (cfg.get("train_dataloader") or {}).get("dataset", {}).get("data_root") == "data/synthetic"
     if not on_embedded_data:

@@ -5,7 +5,8 @@
 # (configs/study/bevfusion-tiny_synthetic.py).
 _base_ = ["./bevfusion-tiny_synthetic.py"]
 data_root = "data/synthetic"
-dataset = dict(scenes=10, frames_per_scene=10, sweeps=0, seed=0, workers=2)  # 80 train / 20 val frames
+# every key stated: the study base's val_scenes=12 would otherwise merge in (and exceed the 10 scenes)
+dataset = dict(scenes=10, val_scenes=2, frames_per_scene=10, sweeps=0, seed=0, workers=2)  # 80 train / 20 val
 work_dir = "work_dirs/demo"
 # 25 % = 2 of the 8 training scenes (20 labelled frames): 200 iterations of batch 2 are enough for both inits
 # to detect cars (a trial: car AP 48 from scratch at 200, 49 at 250); at 10 % (one scene) and 120 iterations
