@@ -763,13 +763,15 @@ class Runner:
                                   context=config_context(self.cfg))
         self._check_classes(loader, None, evaluators)
         on_batch = None
-        stamps: dict[str, tuple[float, str]] = {}  # sample token -> (lidar stamp, lidar frame), for out_mcap
+        stamps: dict[str, tuple[int, str]] = {}  # sample token -> (lidar stamp ns, lidar frame), for out_mcap
         if out_mcap is not None:
             def on_batch(batch, preds):
                 for i in range(len(preds)):
                     if "timestamp" in batch and "sample_token" in batch:
                         frame = batch["lidar_frame"][i] if "lidar_frame" in batch else "LIDAR_TOP"
-                        stamps[str(batch["sample_token"][i])] = (float(batch["timestamp"][i]), str(frame))
+                        t_ns = int(batch["timestamp_ns"][i]) if "timestamp_ns" in batch else \
+                            int(round(float(batch["timestamp"][i]) * 1e9))
+                        stamps[str(batch["sample_token"][i])] = (t_ns, str(frame))
         if show_dir is not None:
             classes = getattr(self.model, "classes", None) or CLASSES
             shown = [0]
@@ -816,10 +818,10 @@ def _write_mcap_predictions(runner: Runner, dataset, predictions: list, stamps: 
             token = str(p.get("sample_token")) if isinstance(p, dict) else None
             if token not in stamps or "boxes_3d" not in p:
                 continue
-            t, frame = stamps[token]
+            t_ns, frame = stamps[token]
             scores = np.asarray(p.get("scores_3d", []), np.float64).reshape(-1)
             keep = scores >= score_thr
-            w.boxes("/pred/boxes", int(round(t * 1e9)), frame, np.asarray(p["boxes_3d"], np.float64)[keep],
+            w.boxes("/pred/boxes", t_ns, frame, np.asarray(p["boxes_3d"], np.float64)[keep],
                     np.asarray(p["labels_3d"], np.int64)[keep], classes, scores=scores[keep])
             n += 1
     print(f"{n} samples of predictions written to {out} (in the log's lidar frame and stamps: open it with the log)")

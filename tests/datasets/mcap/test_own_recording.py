@@ -66,3 +66,35 @@ def test_inspect_train_export_on_the_ouster_recording(tmp_path):
     diffs = compare_inputs(inputs, input_metadata(other))
     assert "lidar.frame: 'os1_sensor' vs 'os1_lidar'" in diffs
     assert any(d.startswith("lidar.intensity[1]: 1.0 vs 850.0") for d in diffs), diffs
+
+
+def test_predictions_on_a_log_go_out_in_its_frame_and_stamps(tmp_path):
+    """test.py --out-mcap on an MCAP log: the predicted boxes in the log's lidar frame, at its sweeps' stamps."""
+    from mcap.reader import make_reader
+
+    from nsmae.runner import Runner
+    from nsmae.runner.checkpoint import atomic_torch_save
+
+    cfg_path = tmp_path / "my_log.py"
+    _run(REPO / "data_tools" / "inspect_mcap.py", LOG, "--config-out", cfg_path)
+    pre = Config.fromfile(str(cfg_path))
+    cfg = Config({**pre.to_dict(), "model": pre.model.detector, "val_evaluator": None, "test_evaluator": None,
+                  "work_dir": str(tmp_path / "w")})
+    cfg.merge_from_dict({"test_dataloader.num_workers": 0, "model.heads.object.test_cfg.score_threshold": 0.0,
+                         "model.heads.object.test_cfg.pre_max_size": 20})
+    torch.manual_seed(0)
+    ckpt = tmp_path / "det.pth"
+    atomic_torch_save({"state_dict": build_model(cfg).state_dict()}, ckpt)
+    out = tmp_path / "preds.mcap"
+    Runner(cfg).test(ckpt, out_mcap=out, show_score_thr=0.0)
+    with open(out, "rb") as f:
+        msgs = [(c.topic, m) for _, c, m in make_reader(f).iter_messages(topics=["/pred/boxes/scene"])]
+    assert len(msgs) == 2  # one per sweep of the log
+    with open(LOG, "rb") as f:  # the clouds' header stamps, read independently
+        from mcap_ros1.decoder import DecoderFactory
+
+        stamps = sorted(m.header.stamp.to_nsec() for *_, m in make_reader(f, decoder_factories=[DecoderFactory()])
+                        .iter_decoded_messages(topics=["/os1_cloud_node/points"]))
+    assert sorted(m.log_time for _, m in msgs) == stamps
+    ents = json.loads(msgs[0][1].data)["entities"]
+    assert ents and {e["frame_id"] for e in ents} == {"os1_sensor"}

@@ -696,6 +696,7 @@ class McapDataset(Dataset):
             "scene_token": f.scene,
             "frame_idx": rank,
             "timestamp": t_l / 1e9,
+            "timestamp_ns": int(t_l),  # exact (a float of seconds since 1970 keeps about 0.1 us; float32 128 s)
             "mcap_file": str(f.path),
             "lidar_path": f"{f.path}#{self.lidar.topic}@{fr['lidar_log_time']}",
             "lidar_frame": fr["lidar_frame"],
