@@ -90,21 +90,17 @@ def _sensor_frame(tree, frame: str) -> tuple[str, str | None]:
     sensor's body frame (``os1_sensor``, x forward by REP 103). A parent that is linked to ``frame`` by a
     static transform, shares its name stem (``os1_``) and is rotated relative to it is suggested instead.
     """
-    if tree is None or frame not in tree or frame not in getattr(tree, "_edges", {}):
+    link = tree.static_parent(frame) if tree is not None else None
+    if link is None or not link[0].startswith(re.split(r"[_/]", frame)[0]):
         return frame, None
-    edge = tree._edges[frame]
-    stem = re.split(r"[_/]", frame)[0]
-    if not edge.static or not edge.parent.startswith(stem):
-        return frame, None
-    tree._finalize()
-    m = np.asarray(edge.mat, dtype=np.float64)  # child -> parent
+    parent, m = link  # child -> parent
     angle = float(np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1.0, 1.0))))
     if angle < 1.0:
         return frame, None
     yaw = float(np.degrees(np.arctan2(m[1, 0], m[0, 0])))
-    return edge.parent, (f"the clouds' frame {frame!r} is turned {angle:.0f} degrees (yaw {yaw:.0f}) relative to "
-                         f"its static parent {edge.parent!r}, the sensor's body frame: points are read in "
-                         f"{edge.parent!r} (x forward, y left, z up); set lidar.frame=None to keep {frame!r}")
+    return parent, (f"the clouds' frame {frame!r} is turned {angle:.0f} degrees (yaw {yaw:.0f}) relative to "
+                    f"its static parent {parent!r}, the sensor's body frame: points are read in {parent!r} "
+                    f"(x forward, y left, z up); set lidar.frame=None to keep {frame!r}")
 
 
 #: voxel sizes a suggested grid picks from (m), and the tiny configs' grid: about 256 cells a side, 40 z layers
@@ -173,8 +169,7 @@ def _suggest(topics: list[dict], layouts: dict, tree=None, model_features: int =
         if "extent" in lay:
             xyz = np.asarray(lay.pop("extent")["xyz"], dtype=np.float64)
             if why:  # the points as McapDataset returns them, in the chosen frame
-                tree._finalize()
-                m = np.asarray(tree._edges[lay["frame_id"]].mat, dtype=np.float64)
+                m = tree.static_parent(lay["frame_id"])[1]
                 xyz = xyz @ m[:3, :3].T + m[:3, 3]
             geo, note = _suggest_geometry(xyz)
             cfg["geometry"] = geo

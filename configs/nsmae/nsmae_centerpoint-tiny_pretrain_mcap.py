@@ -9,8 +9,9 @@
 # file's topics, TF tree and measured intensity; the range from the points' extent). The geometry follows
 # point_cloud_range and voxel_size: the sparse encoder's grid, the BEV depth targets and the render head all
 # derive from it (docs/conventions.md, "Grids"). Defaults: the Ouster OS1-64 example recording.
-_base_ = ["../_base_/models/centerpoint_tiny.py", "../_base_/default_runtime.py",
-          "../_base_/schedules/pretrain_50e.py"]
+# The model, masking, loss, evaluation and schedule are nsmae_centerpoint-tiny_pretrain_synthetic.py's; this file
+# swaps in the recording.
+_base_ = ["./nsmae_centerpoint-tiny_pretrain_synthetic.py"]
 
 data_root = "../shared/data/ouster_os1_64_ros1_mcap"  # the folder the files are relative to
 mcap_files = ["test.mcap"]
@@ -23,10 +24,9 @@ point_cloud_range = [-16.0, -16.0, -3.0, 16.0, 16.0, 5.0]  # x, y, z min then ma
 voxel_size = [0.125, 0.125, 0.2]  # m; the range must be a whole number of voxels (refused otherwise)
 
 geometry = dict(point_cloud_range=point_cloud_range, voxel_size=voxel_size)
-bev_stride = 4  # the tiny sparse encoder's output stride
 _targets = [
     dict(type="PointsRangeFilter"),
-    dict(type="MakeDepthTargets", bev_downsample=bev_stride),  # BEV depth from the UNMASKED points
+    dict(type="MakeDepthTargets", bev_downsample=bev_stride),  # BEV depth from the UNMASKED points (stride 4)
     dict(type="Voxelize", max_num_points=10, max_voxels=60000),
 ]
 train_pipeline = [
@@ -35,26 +35,9 @@ train_pipeline = [
 ] + _targets
 test_pipeline = _targets
 _dataset = dict(_delete_=True, type="McapDataset", data_root=data_root, files=mcap_files, **mcap_topics)
-train_dataloader = dict(batch_size=2, num_workers=2, collate_fn=dict(type="multimodal_collate"),
-                        dataset=dict(_dataset, pipeline=train_pipeline))
-val_dataloader = dict(batch_size=2, num_workers=2, collate_fn=dict(type="multimodal_collate"),
-                      dataset=dict(_dataset, pipeline=test_pipeline))
+train_dataloader = dict(dataset=dict(_dataset, pipeline=train_pipeline))
+val_dataloader = dict(dataset=dict(_dataset, pipeline=test_pipeline))
 test_dataloader = val_dataloader
 
-model = dict(
-    _delete_=True,
-    type="NSMAEPretrainer",
-    detector=model,
-    maskers=dict(voxel=dict(type="VoxelMasker", ratio=0.9)),
-    render_heads=dict(bev=dict(type="BEVRenderHead", in_channels=64, hidden_channels=32, num_layers=1,
-                               sigma_activation="softplus")),
-    losses=dict(depth_bev=dict(type="ReconstructionLoss", p=1, weight=1.0, modality="depth_bev")),
-)
-val_evaluator = dict(type="DepthMetric", views=["bev"], zero_target_views=["bev"])
-test_evaluator = val_evaluator
-train_cfg = dict(by_epoch=True, max_epochs=20, val_interval=1)
-optim_wrapper = dict(optimizer=dict(type="AdamW", lr=3e-3, weight_decay=0.01))
-param_scheduler = dict(type="OneCycleLR", max_lr=3e-3, pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
-checkpoint = dict(interval=1, max_keep_ckpts=2, save_best="bev/RMSE", rule="less")
-early_stopping = dict(monitor="bev/RMSE", rule="less", patience=5)
-log_config = dict(interval=1)
+model = dict(detector=dict(heads=dict(map=None)))  # the lidar-only CenterPoint of centerpoint_tiny.py: no map
+train_cfg = dict(max_epochs=20)  # a recording has few sweeps: more epochs of them

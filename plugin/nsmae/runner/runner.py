@@ -680,9 +680,6 @@ class Runner:
             else ""
         return f"val {where}: {body}{more}"
 
-    def _write_mcap(self, dataset, predictions, stamps, out, score_thr) -> None:
-        _write_mcap_predictions(self, dataset, predictions, stamps, out, score_thr)
-
     @staticmethod
     def _rule_for(name: str, rule: str | None) -> str:
         if rule is not None:
@@ -790,7 +787,7 @@ class Runner:
         metrics, predictions = self.evaluate(loader, evaluators, collect=out is not None or out_mcap is not None,
                                              on_batch=on_batch, formats_out=out)
         if out_mcap is not None and dist.is_main_process():
-            self._write_mcap(loader.dataset, predictions, stamps, out_mcap, show_score_thr)
+            _write_mcap_predictions(self, loader.dataset, predictions, stamps, out_mcap, show_score_thr)
         if show_dir is not None and dist.is_main_process():
             print(f"{shown[0]} detection images written to {show_dir}")
         if dist.is_main_process():

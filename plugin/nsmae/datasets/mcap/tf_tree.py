@@ -180,6 +180,14 @@ class TfTree:
             seen.add(p)
         return chain
 
+    def static_parent(self, frame: str) -> tuple[str, np.ndarray] | None:
+        """``(parent, frame -> parent 4x4)`` when ``frame`` hangs under its parent by a static transform, else None."""
+        e = self._edges.get(frame.lstrip("/"))
+        if e is None or not e.static:
+            return None
+        self._finalize()
+        return e.parent, e.mat.copy()
+
     def root(self, frame: str) -> str:
         """The top of ``frame``'s tree."""
         return self._chain(frame.lstrip("/"))[-1]
