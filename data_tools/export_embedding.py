@@ -15,10 +15,8 @@ out, and the fine-tune initialises them as a scratch run does.
 import argparse
 import sys
 
-import torch
-
 from nsmae.errors import NsmaeError
-from nsmae.fileio import atomic_open
+from nsmae.fileio import atomic_torch_save
 from nsmae.runner.checkpoint import extract_state_dict, load_checkpoint_file
 
 
@@ -33,12 +31,13 @@ def export_embedding(ckpt_path: str, out_path: str) -> int:
         raise NsmaeError(f"{ckpt_path} has no 'embedding.*' weights: is it an NSMAEPretrainer (or detector) "
                          f"checkpoint? Its keys start with {sorted({k.split('.')[0] for k in state})[:8]}")
     meta = dict(ckpt.get("meta") or {})
-    with atomic_open(out_path, "wb") as f:
-        # What the weights read (modalities, geometry, lidar frame and features, image size and normalisation):
-        # a fine-tune's load_from is checked against it. And the config they came from.
-        torch.save({"state_dict": emb, "meta": {"source": str(ckpt_path), "epoch": meta.get("epoch"),
-                                                "iter": meta.get("iter"), "inputs": meta.get("inputs"),
-                                                "config": meta.get("config")}}, f)
+    # What the weights read (modalities, geometry, lidar frame and features, image size and normalisation): a
+    # fine-tune's load_from is checked against it; what was left out (it expects every embedding tensor but
+    # those); the config they came from. Written atomically, with a checksum every load verifies.
+    atomic_torch_save({"state_dict": emb, "meta": {"source": str(ckpt_path), "epoch": meta.get("epoch"),
+                                                   "iter": meta.get("iter"), "inputs": meta.get("inputs"),
+                                                   "not_pretrained": list(skip), "config": meta.get("config")}},
+                      out_path)
     return len(emb)
 
 

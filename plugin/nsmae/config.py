@@ -419,6 +419,21 @@ def _import_custom_modules(spec: Any, config_file: Path) -> None:
             if not allow_failed:
                 raise ConfigError(message) from e
             warnings.warn(message + " (skipped: allow_failed_imports=True)", stacklevel=3)
+        except Exception as e:
+            # The module exists but is broken (a SyntaxError, or its code raised): allow_failed_imports covers
+            # modules that are absent, not ones that fail, so this is an error either way.
+            where = ""
+            if isinstance(e, SyntaxError):
+                where = f" at {e.filename}:{e.lineno}"
+            else:
+                tb = traceback.extract_tb(e.__traceback__)
+                if tb:
+                    where = f" at {tb[-1].filename}:{tb[-1].lineno}"
+            raise ConfigError(
+                f"config {config_file}: custom_imports module {name!r} failed while importing{where} "
+                f"({type(e).__name__}: {e}); fix the module (allow_failed_imports only skips modules that are "
+                f"not found)"
+            ) from e
 
 
 # ----------------------------------------------------------------------------- overrides
@@ -531,9 +546,10 @@ def _coerce(old: Any, new: Any, where: str, allow_new: bool) -> Any:
 #: Keys the runner documents as optional (nsmae.runner): an override may add them without --allow-new-keys, since
 #: they are not typos (``--cfg-options train_cfg.max_iters=50`` for a short run, ``load_cfg.check_inputs=False``).
 OPTIONAL_KEYS = {
-    "": {"load_cfg", "load_from", "resume_from", "early_stopping"},
+    "": {"load_cfg", "load_from", "resume_from", "early_stopping", "divergence_guard"},
+    "divergence_guard": {"loss_factor", "window", "min_history", "check_interval"},
     "train_cfg": {"by_epoch", "max_epochs", "max_iters", "val_interval", "val_begin"},
-    "load_cfg": {"prefix_map", "strict", "check_inputs"},
+    "load_cfg": {"prefix_map", "strict", "check_inputs", "min_loaded"},
     "checkpoint": {"interval", "by_epoch", "max_keep_ckpts", "save_best", "rule", "save_last"},
 }
 

@@ -44,5 +44,9 @@ class DataError(NsmaeError, ValueError):
     """A data file, info file or sample is missing or malformed."""
 
 
-class NonFiniteLossError(NsmaeError, FloatingPointError):
-    """A loss term became NaN or infinite; the message names the step, terms and samples."""
+class DivergenceError(NsmaeError, FloatingPointError):
+    """Training diverged: a loss, gradient, parameter or buffer became non-finite, or the loss exploded."""
+
+
+class NonFiniteLossError(DivergenceError):
+    """A loss term became NaN or infinite (or exploded); the message names the step, terms and samples."""

@@ -116,3 +116,88 @@ def npz_bytes(**arrays: Any) -> bytes:
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 1) -> None:
     """Write ``json_safe(obj)`` as JSON atomically (NaN and inf become null)."""
     atomic_write_text(path, json.dumps(json_safe(obj), indent=indent, allow_nan=False) + "\n")
+
+
+# --------------------------------------------------------------------------- checkpoints with a checksum
+#: where a checkpoint's checksum lives: ``obj["meta"][CHECKSUM_KEY] = {"sha256": <hex digest of the payload>}``
+CHECKSUM_KEY = "checksum"
+
+
+def _feed(h, obj: Any) -> None:
+    """Hash ``obj`` canonically: tensors by dtype, shape and bytes; mappings in sorted key order."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach()
+        if t.layout != torch.strided:
+            t = t.to_dense()
+        t = t.cpu().contiguous().reshape(-1)
+        h.update(f"T{t.dtype}{tuple(obj.shape)};".encode())
+        if t.numel():
+            h.update(memoryview(t.view(torch.uint8).numpy()))
+    elif isinstance(obj, dict):
+        h.update(b"{%d;" % len(obj))
+        for k in sorted(obj, key=lambda k: (type(k).__name__, repr(k))):
+            _feed(h, k)
+            _feed(h, obj[k])
+        h.update(b"}")
+    elif isinstance(obj, list | tuple):
+        h.update(b"[%d;" % len(obj))  # a list and a tuple hash alike: containers may change kind on a round trip
+        for v in obj:
+            _feed(h, v)
+        h.update(b"]")
+    else:
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+
+
+def payload_digest(obj: dict) -> str:
+    """SHA-256 of a checkpoint dict's content, its own checksum entry left out."""
+    import hashlib
+
+    h = hashlib.sha256()
+    meta = obj.get("meta")
+    if isinstance(meta, dict) and CHECKSUM_KEY in meta:
+        obj = {**obj, "meta": {k: v for k, v in meta.items() if k != CHECKSUM_KEY}}
+    _feed(h, obj)
+    return h.hexdigest()
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike, checksum: bool = True) -> None:
+    """``torch.save`` to ``path`` atomically; a dict gets ``meta.checksum`` (see :func:`verify_checksum`).
+
+    The checksum is SHA-256 over the tensors' bytes and the plain values, so a flipped byte anywhere in the
+    payload (which ``torch.load`` itself does not notice: its zip reader skips the CRC) is caught on load.
+    """
+    import torch
+
+    if checksum and isinstance(obj, dict):
+        meta = dict(obj.get("meta") or {})
+        meta.pop(CHECKSUM_KEY, None)
+        obj = {**obj, "meta": meta}
+        meta[CHECKSUM_KEY] = {"sha256": payload_digest(obj)}
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
+
+
+def verify_checksum(obj: Any, path: str | os.PathLike) -> bool:
+    """Check a loaded checkpoint against its ``meta.checksum``; False when it carries none (older files).
+
+    Raises :class:`~nsmae.errors.CheckpointError` naming ``path`` on a mismatch.
+    """
+    from nsmae.errors import CheckpointError
+
+    meta = obj.get("meta") if isinstance(obj, dict) else None
+    entry = meta.get(CHECKSUM_KEY) if isinstance(meta, dict) else None
+    if entry is None:
+        return False
+    want = entry.get("sha256") if isinstance(entry, dict) else None
+    if not isinstance(want, str):
+        raise CheckpointError(f"checkpoint {path}: meta.{CHECKSUM_KEY} is {entry!r}, expected {{'sha256': <hex>}}")
+    got = payload_digest(obj)
+    if got != want:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupted: the SHA-256 of its content is {got[:16]}..., its meta records "
+            f"{want[:16]}... (bytes changed after it was written: a disk, copy or transfer error). Use another "
+            f"checkpoint (train.py --resume falls back to the newest intact one in the work dir)"
+        )
+    return True

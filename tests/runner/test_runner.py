@@ -185,7 +185,11 @@ def test_load_from_with_prefix_map_reports_missing_and_unexpected(tmp_path, toy_
     path = tmp_path / "pre.pth"
     ckpt_mod.atomic_torch_save({"state_dict": sd}, path)
     dst = toy_plugin.ToyMLP(hidden=16, depth=2)  # one more layer than the source
-    report = ckpt_mod.load_weights(dst, path, prefix_map={"embedding.": ""})
+    # By default every tensor of the model (no task heads here) must load: an error that lists what did not.
+    with pytest.raises(CheckpointError, match=r"4 of the 6 tensors.*Not loaded: net.3.weight.*net.6.bias.*"
+                                              r"Shape mismatches: net.3.bias: checkpoint \(1,\) vs model \(16,\)"):
+        ckpt_mod.load_weights(dst, path, prefix_map={"embedding.": ""})
+    report = ckpt_mod.load_weights(dst, path, prefix_map={"embedding.": ""}, min_loaded=0.3)  # 2 of 6 on purpose
     assert torch.equal(dst.net[0].weight, src.net[0].weight)
     assert report["dropped"] == ["heads.cls.weight"]
     assert "net.6.weight" in report["missing"]  # only in the deeper model
@@ -307,11 +311,16 @@ def test_cli_truncated_checkpoint_is_refused_and_nothing_overwritten(tmp_path, w
     latest.unlink()  # latest.pth is a hard link to epoch_1.pth: break the link before damaging it
     latest.write_bytes(data[:1000])
     before = {p.name: p.read_bytes() for p in work.glob("*.pth")}
-    r = run_cli([TRAIN, cfg, "--work-dir", work, "--resume"])
+    # Named explicitly, the truncated file is an error and nothing is written ...
+    r = run_cli([TRAIN, cfg, "--work-dir", work, "--resume", latest])
     _assert_clean_error(r, "latest.pth", "truncated")
     assert {p.name: p.read_bytes() for p in work.glob("*.pth")} == before
     r = run_cli([TEST, cfg, latest])
     _assert_clean_error(r, "latest.pth", "truncated")
+    # ... while --resume without a file passes over it to the newest intact checkpoint and says so.
+    r = run_cli([TRAIN, cfg, "--work-dir", work, "--resume"])
+    assert r.returncode == 0, r.stderr
+    assert "passed over 1 damaged checkpoint(s) and took epoch_1.pth" in r.stderr + r.stdout
 
 
 def test_test_py_writes_metrics_and_predictions(tmp_path, write_toy_config, run_cli):

@@ -114,8 +114,11 @@ def build_dataloader(cfg: Mapping, *, train: bool, seed: int, path: str,
     if len(dataset) == 0:
         raise DataError(f"{path}.dataset is empty ({type(dataset).__name__} has no samples)")
     collate = build_collate(cfg.get("collate_fn"), f"{path}.collate_fn")
-    batch_size = int(cfg.get("batch_size", 1))
-    num_workers = int(cfg.get("num_workers", 0))
+    batch_size, num_workers = cfg.get("batch_size", 1), cfg.get("num_workers", 0)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ConfigError(f"{path}.batch_size must be an integer >= 1 (samples per process), got {batch_size!r}")
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+        raise ConfigError(f"{path}.num_workers must be an integer >= 0, got {num_workers!r}")
     if train:
         sampler = ResumableDistributedSampler(dataset, shuffle=cfg.get("shuffle", True), seed=seed,
                                               drop_last=cfg.get("drop_last", False))

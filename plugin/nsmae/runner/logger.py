@@ -70,6 +70,9 @@ class RunLogger:
     def warning(self, msg: str) -> None:
         self.logger.warning(msg)
 
+    def error(self, msg: str) -> None:
+        self.logger.error(msg)
+
     def scalars(self, mode: str, step: int, values: dict, **context) -> None:
         """One JSON line (and TensorBoard points) for ``values`` at global ``step``."""
         if not self.main:

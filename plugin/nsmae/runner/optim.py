@@ -18,6 +18,7 @@ CosineAnnealingLR) when the config leaves it out.
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Mapping
 
 import torch
@@ -46,6 +47,12 @@ def build_optimizer(model: nn.Module, cfg: Mapping) -> torch.optim.Optimizer:
         raise ConfigError("optim_wrapper needs an 'optimizer' dict, e.g. dict(type='AdamW', lr=1e-4)")
     opt_cfg = dict(cfg["optimizer"])
     cls = _torch_class(torch.optim, opt_cfg.pop("type", None), "optimizer", "optim_wrapper.optimizer.type")
+    for key in ("lr", "weight_decay"):
+        v = opt_cfg.get(key)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ConfigError(f"optim_wrapper.optimizer.{key} must be a finite number >= 0, got {v!r}")
     paramwise = dict(cfg.get("paramwise_cfg") or {})
     norm_mult = paramwise.pop("norm_decay_mult", None)
     bias_mult = paramwise.pop("bias_decay_mult", None)
@@ -79,7 +86,7 @@ def build_optimizer(model: nn.Module, cfg: Mapping) -> torch.optim.Optimizer:
             groups.append({"params": no_bias, "weight_decay": wd * bias_mult})
     try:
         return cls(groups, **opt_cfg)
-    except TypeError as e:
+    except (TypeError, ValueError) as e:  # torch: ValueError("Invalid beta parameter ...") and the like
         raise ConfigError(f"optim_wrapper.optimizer: {cls.__name__}({opt_cfg}) failed: {e}") from e
 
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import itertools
 import math
 import os
 import random
 import re
 import sys
 import time
+import traceback
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -29,21 +31,22 @@ from nsmae.apis.metadata import compare_inputs, input_metadata
 from nsmae.config import Config
 from nsmae.datasets import MultiModalDataset
 from nsmae.datasets.mcap import Ros2McapWriter, export_infos_to_mcap
-from nsmae.errors import CheckpointError, ConfigError, NonFiniteLossError
+from nsmae.errors import CheckpointError, ConfigError, DivergenceError, NonFiniteLossError, NsmaeError
 from nsmae.fileio import atomic_write_json, json_safe
 from nsmae.registry import HOOKS
 from nsmae.runner import dist
 from nsmae.runner.checkpoint import (
     atomic_link_or_copy,
     atomic_torch_save,
-    find_latest_checkpoint,
     get_rng_state,
+    list_resume_candidates,
     load_checkpoint_file,
     load_weights,
     set_rng_state,
 )
 from nsmae.runner.data import ResumableDistributedSampler, batches_per_epoch, build_dataloader
 from nsmae.runner.hooks import Hook
+from nsmae.runner.lock import WorkDirLock
 from nsmae.runner.logger import RunLogger
 from nsmae.runner.optim import build_optimizer, build_scheduler
 from nsmae.structures import CLASSES
@@ -126,20 +129,34 @@ class Runner:
         self.should_stop = False
         self.logger: RunLogger | None = None
         self.hooks: list[Hook] = []
+        self.lock: WorkDirLock | None = None
+        self._loss_history: collections.deque = collections.deque()
 
     # ------------------------------------------------------------------ setup
-    def _prepare_work_dir(self) -> None:
+    def _prepare_work_dir(self) -> str | None:
+        """Create and lock the work dir (rank 0); every rank raises if rank 0 could not. Returns a stale-lock note."""
+        error, note = None, None
         if dist.is_main_process():
             try:
                 self.work_dir.mkdir(parents=True, exist_ok=True)
                 probe = self.work_dir / f".write_probe_{os.getpid()}"
                 probe.write_text("ok")
                 probe.unlink()
+                self.lock = WorkDirLock(self.work_dir)
+                note = self.lock.acquire()
             except OSError as e:
-                raise ConfigError(
-                    f"work dir {self.work_dir} is not writable ({e.strerror or e}); choose another with --work-dir"
-                ) from e
+                error = ConfigError(
+                    f"work dir {self.work_dir} is not writable ({e.strerror or e}); choose another with --work-dir")
+            except ConfigError as e:
+                error = e
+        if dist.is_distributed():  # the other ranks must not wait at a barrier rank 0 never reaches
+            failed = dist.broadcast_object(None if error is None else str(error))
+            if failed is not None and error is None:
+                error = ConfigError(f"rank 0 could not prepare the work dir: {failed}")
+        if error is not None:
+            raise error
         dist.barrier()
+        return note
 
     def _build_model(self) -> nn.Module:
         if "model" not in self.cfg:
@@ -253,6 +270,9 @@ class Runner:
                 raise ConfigError("early_stopping = dict(monitor=<metric>, rule='greater'|'less', patience=5, "
                                   f"min_delta=0.0); got {dict(self.early_stopping)}")
         self.log_interval = int((cfg.get("log_config") or {}).get("interval", 10))
+        self.guard = _divergence_guard(cfg.get("divergence_guard"))
+        self._loss_history = collections.deque(maxlen=self.guard["window"])
+        self._steps_since_check = 0
 
         ow = dict(cfg.get("optim_wrapper") or {})
         if not ow:
@@ -270,13 +290,18 @@ class Runner:
         load_from = cfg.get("load_from")
         if load_from:
             lc = dict(cfg.get("load_cfg") or {})
-            unknown = set(lc) - {"prefix_map", "strict", "check_inputs"}
+            unknown = set(lc) - {"prefix_map", "strict", "check_inputs", "min_loaded"}
             if unknown:
                 raise ConfigError(f"load_cfg: unknown keys {sorted(unknown)}; accepted: prefix_map, strict, "
-                                  f"check_inputs")
+                                  f"check_inputs, min_loaded")
+            min_loaded = lc.get("min_loaded")
+            if min_loaded is not None and (isinstance(min_loaded, bool) or not isinstance(min_loaded, int | float)
+                                           or not 0 < min_loaded <= 1):
+                raise ConfigError(f"load_cfg.min_loaded must be None (every tensor but the task heads) or a share in "
+                                  f"(0, 1], got {min_loaded!r}")
             self._check_inputs_of = load_from if lc.get("check_inputs", True) else None  # once the data is built
             load_weights(self.model, load_from, prefix_map=lc.get("prefix_map"), strict=bool(lc.get("strict", False)),
-                         logger=self.logger)
+                         logger=self.logger, min_loaded=min_loaded)
         if self.world_size > 1:
             wrapper_cfg = dict(cfg.get("model_wrapper_cfg") or {})
             ddp_kwargs = {"find_unused_parameters": bool(wrapper_cfg.get("find_unused_parameters", False))}
@@ -331,6 +356,12 @@ class Runner:
 
     # ----------------------------------------------------------- checkpoints
     def _checkpoint(self) -> dict:
+        bad = _non_finite_tensors(self.model.state_dict())
+        if bad:
+            raise DivergenceError(
+                f"refusing to write a checkpoint at epoch {self.epoch}, iteration {self.iter}: the model holds "
+                f"non-finite tensors ({', '.join(bad[:8])}{', ...' if len(bad) > 8 else ''}); the last checkpoint "
+                f"written stays latest.pth")
         ckpt = {
             "meta": {
                 "epoch": self.epoch,
@@ -376,16 +407,25 @@ class Runner:
     def resume(self, path: str | os.PathLike | None) -> None:
         """Restore model, optimizer, scheduler, scaler, counters, RNG and sampler position."""
         if path in (None, "auto"):
-            found = find_latest_checkpoint(self.work_dir)
-            if found is None:
+            candidates = list_resume_candidates(self.work_dir)
+            if not candidates:
                 self.logger.info(f"resume: no checkpoint in {self.work_dir}; starting from scratch")
                 return
-            path = found
-        ckpt = load_checkpoint_file(path, map_location="cpu")
-        missing = [k for k in ("meta", "state_dict", "optimizer", "rng") if k not in ckpt]
-        if missing:
-            raise CheckpointError(f"cannot resume from {path}: it lacks {missing} (is it a weights-only export? "
-                                  f"use --load-from for those)")
+            path, ckpt, skipped = None, None, []
+            for cand in candidates:  # the newest intact one: a truncated or corrupted file is passed over
+                try:
+                    ckpt = self._read_resume_checkpoint(cand)
+                    path = cand
+                    break
+                except CheckpointError as e:
+                    skipped.append(f"{cand.name}: {e}")
+            if path is None:
+                raise CheckpointError(f"resume: no intact checkpoint in {self.work_dir}: " + " | ".join(skipped))
+            if skipped:
+                self.logger.warning(f"resume: passed over {len(skipped)} damaged checkpoint(s) and took {path.name} "
+                                    f"(the newest intact one): " + " | ".join(skipped))
+        else:
+            ckpt = self._read_resume_checkpoint(path)
         try:
             self.model.load_state_dict(ckpt["state_dict"])
         except RuntimeError as e:
@@ -406,38 +446,73 @@ class Runner:
         self.call_hook("after_load_checkpoint", ckpt)
         self.logger.info(f"resumed from {path} at epoch {self.epoch}, iteration {self.iter}")
 
+    @staticmethod
+    def _read_resume_checkpoint(path) -> dict:
+        ckpt = load_checkpoint_file(path, map_location="cpu")
+        missing = [k for k in ("meta", "state_dict", "optimizer", "rng") if k not in ckpt]
+        if missing:
+            raise CheckpointError(f"cannot resume from {path}: it lacks {missing} (is it a weights-only export? "
+                                  f"use --load-from for those)")
+        bad = _non_finite_tensors(ckpt["state_dict"])
+        if bad:
+            raise CheckpointError(f"cannot resume from {path}: its weights hold non-finite values "
+                                  f"({', '.join(bad[:5])})")
+        return ckpt
+
     # ------------------------------------------------------------------ train
     def train(self, resume: str | None = None) -> dict[str, float]:
         """Train to the end of the schedule (or an early stop); returns the last validation metrics."""
-        self._prepare_work_dir()
+        stale = self._prepare_work_dir()  # refuses a work dir another live run holds
         self.logger = RunLogger(self.work_dir)
-        seed_everything(self.seed + self.rank, self.deterministic)
-        cfg_name = Path(self.cfg.filename).stem if self.cfg.filename else "config"
-        if dist.is_main_process():
-            dump = self.work_dir / f"{cfg_name}.py"
-            if self.cfg.filename and dump.resolve() == Path(self.cfg.filename).resolve():
-                # The config lives in its own work dir: never replace the user's file (and whatever bases it)
-                # with the flattened copy.
-                dump = self.work_dir / f"{cfg_name}.merged.py"
-            self.cfg.dump(dump)
-        self._train_setup()
-        self.logger.info(
-            f"training {type(self.model).__name__} on {self.device} x{self.world_size}: "
-            f"{sum(p.numel() for p in self.model.parameters()):,} parameters, {self.bpe} batches per epoch, "
-            f"work dir {self.work_dir}"
-        )
-        if resume is not None:
-            self.resume(resume)
-        self.call_hook("before_run")
+        if stale:
+            self.logger.warning(stale)
         last_metrics: dict[str, float] = {}
+        started = False
         try:
+            seed_everything(self.seed + self.rank, self.deterministic)
+            cfg_name = Path(self.cfg.filename).stem if self.cfg.filename else "config"
+            if dist.is_main_process():
+                dump = self.work_dir / f"{cfg_name}.py"
+                if self.cfg.filename and dump.resolve() == Path(self.cfg.filename).resolve():
+                    # The config lives in its own work dir: never replace the user's file (and whatever bases it)
+                    # with the flattened copy.
+                    dump = self.work_dir / f"{cfg_name}.merged.py"
+                self.cfg.dump(dump)
+            self._train_setup()
+            self.logger.info(
+                f"training {type(self.model).__name__} on {self.device} x{self.world_size}: "
+                f"{sum(p.numel() for p in self.model.parameters()):,} parameters, {self.bpe} batches per epoch, "
+                f"work dir {self.work_dir}"
+            )
+            if resume is not None:
+                self.resume(resume)
+            self.call_hook("before_run")
+            started = True
             while not self._done() and not self.should_stop:
                 metrics = self._train_epoch()
                 last_metrics = metrics or last_metrics
-        finally:
-            self.call_hook("after_run")
+        except BaseException as e:
+            # The reason a run stopped belongs in its log, not only on the terminal that started it.
+            if isinstance(e, KeyboardInterrupt):
+                self.logger.error("interrupted (KeyboardInterrupt)")
+            elif isinstance(e, Exception):
+                detail = str(e) if isinstance(e, NsmaeError) else "".join(traceback.format_exception(e)).rstrip()
+                self.logger.error(f"{type(e).__name__}: {detail}")
+            latest = self.work_dir / "latest.pth"
+            self.logger.error(
+                f"stopped at epoch {self.epoch}, iteration {self.iter} by {type(e).__name__}; "
+                + (f"latest.pth is the last good checkpoint ({_ckpt_position(latest)})" if latest.is_file()
+                   else "no checkpoint was written"))
+            raise
+        else:
             self.logger.info(f"finished at epoch {self.epoch}, iteration {self.iter}; outputs in {self.work_dir}")
+        finally:
+            if started:
+                self.call_hook("after_run")
             self.logger.close()
+            if self.lock is not None:
+                self.lock.release()
+                self.lock = None
         return last_metrics
 
     def _done(self) -> bool:
@@ -523,17 +598,57 @@ class Runner:
             if not self._grads_checked:
                 self._grads_checked = True
                 self._warn_untrained(self.model)
+            norm = None
             if self.clip_grad:
                 self.scaler.unscale_(self.optimizer)
                 norm = nn.utils.clip_grad_norm_(self.model.parameters(), **self.clip_grad)
                 log_vars["grad_norm"] = float(norm)
+            if not self.scaler.is_enabled():  # float16's scaler skips steps with inf gradients by design
+                self._check_gradients(norm, batch)
             self._step_lr = self.optimizer.param_groups[0]["lr"]  # the lr this step uses (logged as lr)
             self.scaler.step(self.optimizer)
             self.scaler.update()
             self.optimizer.zero_grad(set_to_none=True)
             if self.scheduler is not None:
                 self.scheduler.step()
+            self._steps_since_check += 1
+            if self._steps_since_check >= self.guard["check_interval"]:
+                self._steps_since_check = 0
+                self._check_state(batch)
         return log_vars
+
+    def _where(self, batch: Mapping) -> str:
+        return f"epoch {self.epoch + 1}, iteration {self.iter + 1} (samples {_sample_ids(batch)})"
+
+    def _check_gradients(self, norm: torch.Tensor | None, batch: Mapping) -> None:
+        """Stop before an optimiser step with a non-finite gradient (it would make every weight NaN)."""
+        if norm is None:
+            grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+            if not grads:
+                return
+            norm = nn.utils.get_total_norm(grads, foreach=True)
+        if bool(torch.isfinite(norm)):
+            return
+        bad = [n for n, p in self.model.named_parameters() if p.grad is not None and not bool(p.grad.isfinite().all())]
+        what = (f"non-finite gradients in {len(bad)} parameter tensors ({', '.join(bad[:8])}"
+                f"{', ...' if len(bad) > 8 else ''})" if bad else f"a gradient norm beyond float range ({float(norm)})")
+        raise DivergenceError(
+            f"training diverged at {self._where(batch)}: {what}; the step was not taken. Lower the learning rate "
+            f"or enable optim_wrapper.clip_grad; latest.pth is the last good checkpoint")
+
+    def _check_state(self, batch: Mapping) -> None:
+        """Stop when a parameter or buffer (e.g. a BatchNorm running_var) became non-finite."""
+        tensors = [t for t in itertools.chain(self.model.parameters(), self.model.buffers())
+                   if t.is_floating_point()]
+        if not tensors or bool(torch.isfinite(nn.utils.get_total_norm(tensors, foreach=True))):
+            return
+        bad = _non_finite_tensors(self.model.state_dict())
+        if not bad:  # finite, but so large their norm overflows: diverged just the same
+            bad = ["(values beyond 1e19: the norm of the weights overflows float32)"]
+        raise DivergenceError(
+            f"training diverged at {self._where(batch)}: the model holds non-finite values in {', '.join(bad[:8])}"
+            f"{', ...' if len(bad) > 8 else ''}. Lower the learning rate or enable optim_wrapper.clip_grad; "
+            f"latest.pth is the last good checkpoint")
 
     def _warn_untrained(self, model: nn.Module) -> None:
         """Once per run, after the first backward: name the trainable parameters no loss reached.
@@ -572,20 +687,35 @@ class Runner:
             raise ConfigError(f"{type(self.model).__name__}.loss returned no entry whose key starts with 'loss' "
                               f"(got {sorted(log_vars)}); the runner optimises the sum of those")
         total = sum(log_vars[k] for k in loss_keys)
-        finite = torch.stack([torch.isfinite(log_vars[k].detach().float()).all() for k in log_vars]).all()
-        if dist.is_distributed():
-            flag = finite.to(torch.int32).to(self.device)
+        finite = bool(torch.stack([torch.isfinite(log_vars[k].detach().float()).all() for k in log_vars]).all())
+        total_f = float(total.detach().float())
+        factor, hist = self.guard["loss_factor"], self._loss_history
+        median = float(np.median(hist)) if len(hist) >= self.guard["min_history"] else None
+        exploded = finite and factor is not None and median is not None and median > 0 and total_f > factor * median
+        ok = finite and not exploded
+        if dist.is_distributed():  # every rank stops together
+            flag = torch.tensor(int(ok), dtype=torch.int32, device=self.device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
-            finite = flag.bool()
-        if not bool(finite):
+            peer_failed, ok = ok and not bool(flag), bool(flag)
+        else:
+            peer_failed = False
+        if not ok:
             terms = {k: float(v.detach().float()) for k, v in log_vars.items()}
+            if peer_failed:
+                what = "another rank's loss was non-finite or exploded"
+            elif not finite:
+                what = "non-finite loss"
+            else:
+                what = (f"the loss exploded: {total_f:.4g} is more than divergence_guard.loss_factor={factor:g} "
+                        f"times its running median {median:.4g} (last {len(hist)} iterations)")
             raise NonFiniteLossError(
-                f"non-finite loss at epoch {self.epoch + 1}, iteration {self.iter + 1} (rank {self.rank}): "
+                f"{what} at epoch {self.epoch + 1}, iteration {self.iter + 1} (rank {self.rank}): "
                 f"terms {terms}; samples {_sample_ids(batch)}. Lower the learning rate, enable clip_grad, or check "
-                f"these samples."
+                f"these samples; latest.pth is the last good checkpoint."
             )
+        hist.append(total_f)
         values = {k: float(v.detach().float()) for k, v in log_vars.items()}
-        values["loss"] = float(total.detach().float())
+        values["loss"] = total_f
         return total, values
 
     def _log_train(self, window: Mapping[str, list[float]], t0: float) -> None:
@@ -597,6 +727,8 @@ class Runner:
         lr = self.optimizer.param_groups[0]["lr"] if lr is None else lr
         dt = (time.perf_counter() - t0) / n
         eta = dt * (self.total_iters - self.iter)
+        if self.lock is not None:
+            self.lock.heartbeat()
         self.logger.scalars("train", self.iter, {"lr": lr, "time": dt, **means}, epoch=self.epoch + 1,
                             inner_iter=self.inner_iter)
         terms = "  ".join(f"{k}: {v:.4g}" for k, v in means.items())
@@ -751,6 +883,11 @@ class Runner:
         self._setup_amp()
         self.model = self._build_model()
         load_weights(self.model, checkpoint, strict=True, logger=self.logger)
+        bad = _non_finite_tensors(self.model.state_dict())
+        if bad:
+            raise CheckpointError(f"checkpoint {checkpoint} holds non-finite weights or buffers ({', '.join(bad[:8])}"
+                                  f"{', ...' if len(bad) > 8 else ''}): the run that wrote it diverged; evaluate an "
+                                  f"earlier checkpoint")
         key = "test_dataloader" if self.cfg.get("test_dataloader") is not None else "val_dataloader"
         if self.cfg.get(key) is None:
             raise ConfigError("the config has neither test_dataloader nor val_dataloader")
@@ -822,6 +959,48 @@ def _write_mcap_predictions(runner: Runner, dataset, predictions: list, stamps: 
                     np.asarray(p["labels_3d"], np.int64)[keep], classes, scores=scores[keep])
             n += 1
     print(f"{n} samples of predictions written to {out} (in the log's lidar frame and stamps: open it with the log)")
+
+
+_GUARD_DEFAULTS = {"loss_factor": 100.0, "window": 50, "min_history": 20, "check_interval": 1}
+
+
+def _divergence_guard(cfg: Mapping | None) -> dict:
+    """``divergence_guard = dict(loss_factor=100.0, window=50, min_history=20, check_interval=1)``.
+
+    The run stops when the loss exceeds ``loss_factor`` times the median of the last ``window`` losses (once
+    ``min_history`` are known; ``loss_factor=None`` turns this off), and checks parameters and buffers for
+    non-finite values every ``check_interval`` optimiser steps (and always before writing a checkpoint). Losses
+    and gradients are checked at every step.
+    """
+    g = dict(_GUARD_DEFAULTS)
+    cfg = dict(cfg or {})
+    unknown = set(cfg) - set(g)
+    if unknown:
+        raise ConfigError(f"divergence_guard: unknown keys {sorted(unknown)}; accepted: {sorted(g)}")
+    g.update(cfg)
+    f = g["loss_factor"]
+    if f is not None and (isinstance(f, bool) or not isinstance(f, int | float) or not f > 1):
+        raise ConfigError(f"divergence_guard.loss_factor must be a number > 1 or None (off), got {f!r}")
+    for k in ("window", "min_history", "check_interval"):
+        if isinstance(g[k], bool) or not isinstance(g[k], int) or g[k] < 1:
+            raise ConfigError(f"divergence_guard.{k} must be an integer >= 1, got {g[k]!r}")
+    if g["min_history"] > g["window"]:
+        raise ConfigError(f"divergence_guard.min_history ({g['min_history']}) cannot exceed window ({g['window']})")
+    return g
+
+
+def _non_finite_tensors(state: Mapping) -> list[str]:
+    """Names of the floating-point tensors of a state dict that hold NaN or inf."""
+    return [k for k, v in state.items()
+            if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def _ckpt_position(path: Path) -> str:
+    try:
+        meta = load_checkpoint_file(path).get("meta") or {}
+        return f"epoch {meta.get('epoch')}, iteration {meta.get('iter')}"
+    except CheckpointError as e:
+        return f"unreadable: {e}"
 
 
 def _fmt_time(seconds: float) -> str:

@@ -71,6 +71,8 @@ class BEVDetector3D(nn.Module):
 
     #: modalities the embedding must have (checked at build time)
     modalities: tuple[str, ...] = ()
+    #: key prefixes of the task heads: a ``load_from`` need not fill them (a fine-tune may change the classes)
+    TASK_HEADS: tuple[str, ...] = ("heads.",)
 
     def __init__(
         self,

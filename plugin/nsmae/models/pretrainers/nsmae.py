@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from nsmae.errors import ConfigError, DataError
-from nsmae.fileio import atomic_open
+from nsmae.fileio import atomic_torch_save
 from nsmae.models.embedding import batch_size
 from nsmae.models.renderers.ray_samplers import gather_rays
 from nsmae.models.renderers.targets import DEFAULT_TARGETS, make_color_target
@@ -296,7 +296,8 @@ class NSMAEPretrainer(nn.Module):
 
         ``inputs``: what the weights read (``nsmae.apis.input_metadata(cfg)``); a fine-tune checks it.
         """
-        with atomic_open(path, "wb") as f:
-            torch.save({"state_dict": self.embedding_state_dict(),
-                        "meta": {"source": "NSMAEPretrainer", "detector": str(self.detector_type),
-                                 "inputs": None if inputs is None else dict(inputs)}}, f)
+        # not_pretrained: the fine-tune's load_from expects every embedding tensor but these.
+        atomic_torch_save({"state_dict": self.embedding_state_dict(),
+                           "meta": {"source": "NSMAEPretrainer", "detector": str(self.detector_type),
+                                    "not_pretrained": self.not_pretrained(),
+                                    "inputs": None if inputs is None else dict(inputs)}}, path)
