@@ -63,6 +63,16 @@ def convert(files: list[str], topics: dict, out: str | Path, split: str = "train
     irange = [0.0, 1.0] if ds.lidar.normalize_intensity else list(ds.lidar.intensity_range)
     written_sweeps: set[str] = set()
     data_list = []
+    i_col = feats.index("intensity") if "intensity" in feats else None
+    seen = [np.inf, -np.inf]  # the intensities written, checked against the declared range at the end
+
+    def _seen(points: np.ndarray) -> None:
+        if i_col is not None and len(points):
+            col = points[:, i_col]
+            col = col[np.isfinite(col)]
+            if len(col):
+                seen[0], seen[1] = min(seen[0], float(col.min())), max(seen[1], float(col.max()))
+
     for i in range(len(ds)):
         fr = ds.load_frame(i, raw_images=True)
         f, rank = fr["file"], fr["rank"]
@@ -70,6 +80,7 @@ def convert(files: list[str], topics: dict, out: str | Path, split: str = "train
         rel = f"samples/LIDAR_TOP/{token}.bin"
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         fr["cloud"].astype("<f4").tofile(out / rel)
+        _seen(fr["cloud"])
         sweeps = []
         for sw in fr["sweeps"]:
             srel = f"sweeps/LIDAR_TOP/{f.scene}_{sw['log_time']}.bin"
@@ -77,7 +88,9 @@ def convert(files: list[str], topics: dict, out: str | Path, split: str = "train
                 (out / srel).parent.mkdir(parents=True, exist_ok=True)
                 sw["points"].astype("<f4").tofile(out / srel)
                 written_sweeps.add(srel)
-            sweeps.append({"path": srel, "timestamp": sw["stamp_ns"] / 1e9, "sensor2lidar": sw["sensor2lidar"]})
+                _seen(sw["points"])
+            sweeps.append({"path": srel, "timestamp": sw["stamp_ns"] / 1e9, "sensor2lidar": sw["sensor2lidar"],
+                           "num_points": int(len(sw["points"]))})
         cams = {}
         for cam in fr["cameras"]:
             name = cam["name"]
@@ -99,9 +112,17 @@ def convert(files: list[str], topics: dict, out: str | Path, split: str = "train
         data_list.append({
             "sample_idx": i, "token": token, "scene_token": f.scene, "frame_idx": rank,
             "timestamp": fr["stamp_ns"] / 1e9, "ego2global": fr["ego2global"],
-            "lidar": {"path": rel, "num_features": len(feats), "lidar2ego": fr["lidar2ego"]},
+            "lidar": {"path": rel, "num_features": len(feats), "num_points": int(len(fr["cloud"])),
+                      "lidar2ego": fr["lidar2ego"]},
             "sweeps": sweeps, "cameras": cams,
         })
+    if np.isfinite(seen[0]) and not irange[0] <= seen[0] <= seen[1] <= irange[1]:
+        # LoadPoints refuses intensities outside the declared range: say so now, not at the first training step.
+        raise NsmaeError(
+            f"convert_mcap: the intensities of {ds.lidar.topic} span [{seen[0]:g}, {seen[1]:g}], outside the "
+            f"declared lidar.intensity_range {irange}; set mcap_topics['lidar']['intensity_range'] to the sensor's "
+            f"range (e.g. [0, {2 ** int(np.ceil(np.log2(max(seen[1], 1.0) + 1))) - 1}]) or normalize_intensity="
+            f"True (data_tools/inspect_mcap.py --config-out measures it)")
     from nsmae.structures import CLASSES, MAP_LAYERS
 
     infos = {

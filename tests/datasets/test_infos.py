@@ -6,10 +6,13 @@ import copy
 import json
 import math
 import os
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from nsmae.datasets.infos import KITTI_CALIB_SHAPES, load_infos, resolve_path, validate_infos, write_infos
 from nsmae.errors import DataError
@@ -360,3 +363,97 @@ def test_real_kitti_infos_validate_and_bad_fields_are_named(tmp_path):
                                                                    ["Tr_velo_to_cam"])
     with pytest.raises(DataError, match=r"data_list\[2\]\.kitti_calib\.Tr_velo_to_cam: expected a 3x4 rigid"):
         validate_infos(bad, "real.json")
+
+
+# ------------------------------------------------------------------------------------------- recorded point counts
+def test_optional_point_counts():
+    infos = valid_infos()
+    infos["data_list"][0]["lidar"]["num_points"] = 34688
+    infos["data_list"][0]["sweeps"][0]["num_points"] = 0
+    validate_infos(infos, "x.json")
+    infos["data_list"][0]["lidar"]["num_points"] = 3.0
+    with pytest.raises(DataError, match=r"x\.json: field data_list\[0\]\.lidar\.num_points: expected an integer >= 0 "
+                                        r"\(the rows of the point file\), got the number 3\.0"):
+        validate_infos(infos, "x.json")
+    infos["data_list"][0]["lidar"]["num_points"] = 1
+    infos["data_list"][0]["sweeps"][0]["num_points"] = -1
+    with pytest.raises(DataError, match=r"field data_list\[0\]\.sweeps\[0\]\.num_points: expected an integer >= 0"):
+        validate_infos(infos, "x.json")
+
+
+# ----------------------------------------------------------------------------------------------------- fuzzing
+FUZZ = settings(max_examples=int(os.environ.get("NSMAE_FUZZ_EXAMPLES", "40")), deadline=timedelta(seconds=2),
+                database=None, suppress_health_check=[HealthCheck.too_slow])
+
+_HUGE = "<an integer of 5001 digits, which json.dumps cannot write>"
+_json_values = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.sampled_from([10**400, -(10**400), _HUGE]),
+              st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=6)),
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+    max_leaves=6,
+)
+
+
+def _nodes(obj, path=()):
+    """Every (path, value) of a parsed JSON tree, the root included."""
+    yield path, obj
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        yield from _nodes(v, (*path, k))
+
+
+def _replace(tree, path, value):
+    if not path:
+        return value
+    parent = tree
+    for k in path[:-1]:
+        parent = parent[k]
+    if value is _DELETE:
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = value
+    return tree
+
+
+_mutation = st.one_of(
+    st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
+    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
+                                        min_size=1, max_size=4)),
+    st.tuples(st.just("type"), st.lists(st.tuples(st.floats(0, 1, exclude_max=True),
+                                                  st.one_of(_json_values, st.just(_DELETE))), min_size=1, max_size=3)),
+)
+
+
+@FUZZ
+@given(kitti=st.booleans(), mutation=_mutation)
+def test_fuzz_info_loader(tmp_path_factory, kitti, mutation):
+    """Truncated, byte-flipped or retyped valid infos load, or fail with a DataError naming the file (and the field
+    for a retyped value) -- never a KeyError / TypeError / AttributeError / IndexError / OverflowError traceback."""
+    infos = copy.deepcopy(valid_kitti_infos() if kitti else valid_infos())  # they share module-level matrices
+    kind, arg = mutation
+    if kind == "type":
+        for where, value in arg:
+            nodes = list(_nodes(infos))
+            path, _ = nodes[int(where * len(nodes))]
+            if value is _DELETE and not path:
+                continue
+            infos = _replace(infos, path, value if value is _DELETE else copy.deepcopy(value))
+        data = json.dumps(infos).replace(json.dumps(_HUGE), "1" + "0" * 5000).encode()
+    else:
+        data = bytearray(json.dumps(infos).encode())
+        if kind == "truncate":
+            data = data[: int(arg * len(data))]
+        else:
+            for where, mask in arg:
+                data[int(where * len(data))] ^= mask
+    path = tmp_path_factory.getbasetemp() / "fuzz_infos.json"
+    path.write_bytes(bytes(data))
+    try:
+        out = load_infos(path)
+    except DataError as e:
+        msg = str(e)
+        assert msg.startswith(f"info file {path}"), msg
+        if kind == "type" and "cannot be parsed" not in msg:  # a value json.loads refuses has no field name
+            assert " field " in msg, msg
+    else:
+        assert isinstance(out, dict) and isinstance(out["data_list"], list)

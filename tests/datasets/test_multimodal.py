@@ -281,3 +281,24 @@ def test_dataset_pickles_for_worker_processes(root):
     ds = MultiModalDataset(root, "infos_train.json", pipeline=[dict(type="LoadPoints")])
     clone = pickle.loads(pickle.dumps(ds))
     np.testing.assert_array_equal(clone[2]["points"], ds[2]["points"])
+
+
+def test_generated_infos_record_point_counts_and_a_cut_file_is_refused(tmp_path, synthetic_root):
+    # The fault campaign's case: a .bin cut at a row boundary trained without a word. The generator records
+    # each keyframe's point count; the dataset hands it to LoadPoints, which compares the file with it.
+    import shutil
+    from pathlib import Path
+
+    from nsmae.errors import DataError
+
+    root = tmp_path / "copy"
+    shutil.copytree(synthetic_root, root)
+    ds = MultiModalDataset(root, "infos_train.json", pipeline=[dict(type="LoadPoints")])
+    info = ds.get_data_info(0)
+    n = info["lidar_num_points"]
+    assert n == (Path(info["lidar_path"]).stat().st_size // 20) > 0
+    assert len(ds[0]["points"]) > 0
+    data = Path(info["lidar_path"]).read_bytes()
+    Path(info["lidar_path"]).write_bytes(data[: (n - 3) * 20])  # three whole rows fewer
+    with pytest.raises(DataError, match=rf"holds {n - 3} points but the info records {n} \(lidar.num_points\)"):
+        ds[0]

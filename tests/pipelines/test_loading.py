@@ -34,6 +34,8 @@ def test_points_with_sweeps_and_time_lag(tmp_path):
     rng = np.random.default_rng(0)
     key = rng.uniform(-10, 10, (50, 5)).astype(np.float32)
     s1, s2 = rng.uniform(-10, 10, (20, 5)).astype(np.float32), rng.uniform(-10, 10, (30, 5)).astype(np.float32)
+    for cloud in (key, s1, s2):  # intensity within the declared intensity_range (0, 255)
+        cloud[:, 3] = rng.uniform(0, 255, len(cloud))
     t1, t2 = _rz(0.1, (1.0, 0.5, 0.0)), _rz(-0.2, (2.0, -0.5, 0.1))
     res = _points_results(tmp_path, key, [(s1, t1, 9.95), (s2, t2, 9.9)])
     out = LoadPoints(use_dims=[0, 1, 2, 3], max_sweeps=1, time_lag=True)(dict(res))
@@ -89,9 +91,10 @@ def test_missing_point_files_name_sample_and_path(tmp_path):
 
 
 def test_empty_cloud_gives_empty_outputs(tmp_path):
-    res = _points_results(tmp_path, np.zeros((0, 5), np.float32))
+    # An empty FILE is an error (tests/pipelines/test_bad_points.py); a cloud emptied by remove_close is not.
+    res = _points_results(tmp_path, np.full((3, 5), 0.5, np.float32))
     res.update(img_shape=np.array([[32, 64]]), lidar2img=np.eye(4)[None].astype(np.float32))
-    out = LoadPoints(use_dims=4)(res)
+    out = LoadPoints(use_dims=4, remove_close=2.0)(res)
     assert out["points"].shape == (0, 5) and out["num_nonfinite_points"] == 0
     geometry = Geometry([-10, -10, -3, 10, 10, 3], [1, 1, 1])
     out = MakeDepthTargets(downsample=4, geometry=geometry)(out)

@@ -16,13 +16,16 @@ The checks are explicit code (no jsonschema):
   ``timestamp`` (finite seconds), ``ego2global`` (4x4 rigid), ``lidar``
   (``path``, ``num_features`` equal to ``len(point_features)``, 4x4 rigid
   ``lidar2ego``; optional 4x4 rigid ``sensor2lidar``, the map of the raw
-  point file's sensor frame into the lidar frame, identity when absent),
+  point file's sensor frame into the lidar frame, identity when absent;
+  optional ``num_points``, an int >= 0: the rows of the point file, which
+  ``LoadPoints`` checks),
   ``sweeps`` (a list, newest first: timestamps non-increasing
   and not after the sample's; each with ``path``, ``timestamp``, 4x4 rigid
-  ``sensor2lidar``), ``cameras`` (one entry for each of ``metainfo.cameras``
-  and no other: ``path``, ``width`` and ``height`` (ints > 0), ``cam_intrinsic``
-  (3x3, last row ``[0, 0, 1]``, positive focal lengths), 4x4 rigid
-  ``cam2lidar`` and ``cam2ego``, ``timestamp``).
+  ``sensor2lidar``, optional ``num_points`` as for ``lidar``), ``cameras``
+  (one entry for each of ``metainfo.cameras`` and no other: ``path``,
+  ``width`` and ``height`` (ints > 0), ``cam_intrinsic`` (3x3, last row
+  ``[0, 0, 1]``, positive focal lengths), 4x4 rigid ``cam2lidar`` and
+  ``cam2ego``, ``timestamp``).
 - ``annos`` (optional): ``gt_boxes`` (M rows of 7 finite numbers, sizes > 0),
   ``gt_velocity`` (M rows of 2; finite, or ``null`` / NaN where unknown, as
   for nuScenes' single-frame annotations), ``gt_names`` (each in
@@ -89,8 +92,20 @@ _KITTI_ROWS = {"bbox": (4, "x1, y1, x2, y2 px"), "dimensions": (3, "h, w, l"),
                "location": (3, "bottom centre x, y, z in the rectified camera frame")}
 
 
+def _finite(x: int | float) -> bool:
+    """``math.isfinite`` that calls an int beyond the float range (JSON allows ``1`` followed by 400 zeros) not
+    finite instead of raising OverflowError."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
 def _short(value: Any, limit: int = 120) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except ValueError:  # an int of over 4300 digits somewhere inside
+        text = f"<{type(value).__name__} holding a huge integer>"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -99,6 +114,8 @@ def _kind(value: Any) -> str:
         return "null"
     if isinstance(value, bool):
         return "a boolean"
+    if isinstance(value, int) and value.bit_length() > 1000:  # repr refuses ints of over 4300 digits
+        return f"an integer of {value.bit_length()} bits"
     if isinstance(value, int | float):
         return f"the number {value!r}"
     if isinstance(value, str):
@@ -153,7 +170,7 @@ class _Checker:
         return value
 
     def number(self, value: Any, path: str, positive: bool = False) -> float:
-        ok = type(value) in _NUMBER_TYPES and math.isfinite(value)
+        ok = type(value) in _NUMBER_TYPES and _finite(value)
         if not ok or (positive and value <= 0):
             self.fail(path, "a finite number" + (" > 0" if positive else ""), _kind(value))
         return float(value)
@@ -193,14 +210,14 @@ class _Checker:
             if not isinstance(row, list) or len(row) != cols:
                 self.fail(path, expected, f"row {r} = {_short(row)}")
             for c, x in enumerate(row):
-                if not isinstance(x, int | float) or isinstance(x, bool) or not math.isfinite(x):
+                if not isinstance(x, int | float) or isinstance(x, bool) or not _finite(x):
                     self.fail(path, expected, f"element [{r}][{c}] = {x!r}")
         return np.asarray(value, dtype=np.float64)
 
     def _stack(self, items: list[tuple[str, Any]], shape: tuple[int, int]) -> np.ndarray:
         try:
             arr = np.asarray([v for _, v in items], dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # ragged, non-numeric, or an int beyond float64
             arr = None
         if arr is None or arr.shape != (len(items), *shape) or not np.isfinite(arr).all():
             for p, v in items:  # find and name the first malformed one
@@ -337,6 +354,11 @@ def _check_metainfo(ck: _Checker, meta: Any) -> dict:
     return meta
 
 
+def _count(ck: _Checker, value: Any, path: str) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        ck.fail(path, "an integer >= 0 (the rows of the point file)", _kind(value))
+
+
 def _check_sample(ck: _Checker, s: Any, p: str, meta: dict) -> None:
     ck.obj(s, p)
     ck.integer(ck.get(s, "sample_idx", f"{p}.sample_idx", "an integer"), f"{p}.sample_idx")
@@ -357,6 +379,8 @@ def _check_sample(ck: _Checker, s: Any, p: str, meta: dict) -> None:
               rigid=True)
     if "sensor2lidar" in lidar:  # raw keyframe sensor frame -> lidar frame (identity when absent)
         ck.matrix(lidar["sensor2lidar"], f"{p}.lidar.sensor2lidar", rigid=True)
+    if "num_points" in lidar:  # the rows of the point file: LoadPoints refuses a file with another count
+        _count(ck, lidar["num_points"], f"{p}.lidar.num_points")
 
     sweeps = ck.lst(ck.get(s, "sweeps", f"{p}.sweeps", "a list (may be empty)"), f"{p}.sweeps")
     prev = stamp
@@ -371,6 +395,8 @@ def _check_sample(ck: _Checker, s: Any, p: str, meta: dict) -> None:
         prev = t
         ck.matrix(ck.get(sw, "sensor2lidar", f"{q}.sensor2lidar", "a 4x4 transform"), f"{q}.sensor2lidar",
                   rigid=True)
+        if "num_points" in sw:
+            _count(ck, sw["num_points"], f"{q}.num_points")
 
     cams = ck.obj(ck.get(s, "cameras", f"{p}.cameras", "an object camera name -> camera"), f"{p}.cameras")
     wanted = meta["cameras"]
@@ -418,14 +444,15 @@ def _rows(ck: _Checker, value: Any, path: str, cols: int, allow_nan: bool, what:
     ck.lst(value, path, f"a list of rows of {cols} numbers ({what})")
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(len(value), -1) if value else np.zeros((0, cols))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # ragged, non-numeric, or an int beyond float64
         arr = None
+
     def bad_num(x: Any) -> bool:
         if x is None:
             return not allow_nan
         if not isinstance(x, int | float) or isinstance(x, bool):
             return True
-        return not (math.isfinite(x) or (allow_nan and math.isnan(x)))
+        return not (_finite(x) or (allow_nan and isinstance(x, float) and math.isnan(x)))
 
     if arr is None or arr.shape[1] != cols or not (np.isfinite(arr) | (np.isnan(arr) & allow_nan)).all():
         for i, row in enumerate(value):
@@ -465,11 +492,10 @@ def _check_annos(ck: _Checker, annos: Any, p: str, meta: dict) -> None:
     if not _ATTRS.issuperset(attrs):
         i = next(i for i, a in enumerate(attrs) if a not in _ATTRS)
         ck.fail(f"{p}.gt_attrs[{i}]", f"'' or a nuScenes attribute {list(ATTRIBUTES)}", _kind(attrs[i]))
-    counts = np.asarray(npts) if npts else np.zeros(0, np.int64)
-    if counts.dtype.kind not in "iu" or counts.ndim != 1 or (counts < 0).any():
-        for i, n in enumerate(npts):
-            if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-                ck.fail(f"{p}.num_lidar_pts[{i}]", "an integer >= 0", _kind(n))
+    counts = _numbers(ck, npts, f"{p}.num_lidar_pts", integer=True)  # names a non-integer (a list, ...)
+    if (counts < 0).any():
+        i = int(np.argmax(counts < 0))
+        ck.fail(f"{p}.num_lidar_pts[{i}]", "an integer >= 0", _kind(npts[i]))
     if "kitti" in annos:
         _check_kitti_anno(ck, annos["kitti"], f"{p}.kitti", names)
 
@@ -588,6 +614,8 @@ def load_infos(path: str | os.PathLike, validate: bool = True) -> dict:
         infos = json.loads(text)
     except json.JSONDecodeError as e:
         raise DataError(f"info file {path} is not valid JSON: {e.msg} at line {e.lineno}, column {e.colno}") from e
+    except (ValueError, RecursionError) as e:  # an integer of over 4300 digits; arrays nested beyond the stack
+        raise DataError(f"info file {path} cannot be parsed: {e}") from e
     return validate_infos(infos, path) if validate else infos
 
 

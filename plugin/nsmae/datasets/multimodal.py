@@ -238,9 +238,12 @@ class MultiModalDataset(Dataset):
         sweeps = s["sweeps"] if self.max_sweeps is None else s["sweeps"][: self.max_sweeps]
         res["sweeps"] = [
             {"path": self._resolve(sw["path"], f"{p}.sweeps[{k}].path"), "timestamp": float(sw["timestamp"]),
-             "sensor2lidar": _f64(sw["sensor2lidar"])}
+             "sensor2lidar": _f64(sw["sensor2lidar"]),
+             **({"num_points": int(sw["num_points"])} if sw.get("num_points") is not None else {})}
             for k, sw in enumerate(sweeps)
         ]
+        if lidar.get("num_points") is not None:  # LoadPoints checks the file against it (a cut .bin)
+            res["lidar_num_points"] = int(lidar["num_points"])
         cams = [s["cameras"][c] for c in self.cameras]
         res["cam_names"] = list(self.cameras)
         res["img_paths"] = [self._resolve(c["path"], f"{p}.cameras.{name}.path") for c, name in zip(cams, self.cameras)]

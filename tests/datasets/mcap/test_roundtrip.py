@@ -96,7 +96,7 @@ def test_export_with_camera_time_offsets(synthetic_root, tmp_path):
     np.testing.assert_allclose(r["cam_timestamps"] - r["timestamp"], 0.02, atol=1e-6)
 
 
-def test_convert_tool_gives_the_same_samples(synthetic_root, tmp_path):
+def test_convert_tool_gives_the_same_samples(synthetic_root, tmp_path, capsys):
     out = tmp_path / "scene.mcap"
     export_infos_to_mcap(synthetic_root / "infos_train.json", out)
     meta = load_infos(synthetic_root / "infos_train.json")["metainfo"]
@@ -111,6 +111,15 @@ def test_convert_tool_gives_the_same_samples(synthetic_root, tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text("lidar = '/x'\n")
     assert conv.main([str(out), "--config", str(bad), "--out", str(tmp_path / "c2")]) == 2
+    # Intensities outside the declared range would be refused by LoadPoints at the first step: said at conversion.
+    topics = _topics(meta)
+    topics["lidar"]["intensity_range"] = [0.0, 0.25]
+    narrow = tmp_path / "narrow.py"
+    narrow.write_text("mcap_topics = " + repr({**topics, "index_cache": str(tmp_path)}) + "\n")
+    capsys.readouterr()
+    assert conv.main([str(out), "--config", str(narrow), "--out", str(tmp_path / "c3")]) == 2
+    assert "outside the declared lidar.intensity_range [0.0, 0.25]" in capsys.readouterr().err
+    assert not (tmp_path / "c3" / "infos_train.json").exists()
 
 
 def test_inspect_and_export_tools(synthetic_root, tmp_path, capsys):

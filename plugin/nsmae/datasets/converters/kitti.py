@@ -297,7 +297,8 @@ def _convert_frame(root: Path, folder: Path, frame: str, sample_idx: int, classe
         "frame_idx": 0,
         "timestamp": 0.0,
         "ego2global": eye,
-        "lidar": {"path": _rel(lidar_path, root), "num_features": len(POINT_FEATURES), "lidar2ego": eye,
+        "lidar": {"path": _rel(lidar_path, root), "num_features": len(POINT_FEATURES), "num_points": int(len(points)),
+                  "lidar2ego": eye,
                   "sensor2lidar": eye},
         "sweeps": [],
         "cameras": {CAMERA: {

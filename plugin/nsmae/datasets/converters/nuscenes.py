@@ -474,6 +474,15 @@ class _Converter:
         self.with_annos = len(tables.rows("sample_annotation")) > 0
 
     # ------------------------------------------------------------------ helpers
+    def _num_points(self, sd: dict) -> dict:
+        """``{"num_points": n}`` from the point file's size (float32 rows of the format's 5 features) when the
+        files are checked and the size is whole rows; ``{}`` otherwise. LoadPoints compares the file with it."""
+        if not self.check_files:
+            return {}
+        size = (self.root / sd["filename"]).stat().st_size
+        row = 4 * len(_POINT_FEATURES)
+        return {"num_points": size // row} if size % row == 0 else {}
+
     def _path(self, sd: dict) -> str:
         rel = sd["filename"]
         field = f"sample_data[{sd['token']}].filename"
@@ -523,7 +532,7 @@ class _Converter:
                 break
             s2e, e2g, _ = self._sensor2global(prev)
             sweeps.append({"path": self._path(prev), "timestamp": prev["timestamp"] * 1e-6,
-                           "sensor2lidar": _m(into_ours @ e2g @ s2e)})
+                           "sensor2lidar": _m(into_ours @ e2g @ s2e), **self._num_points(prev)})
             cur = prev
 
         cams = {}
@@ -546,7 +555,7 @@ class _Converter:
             "sample_idx": sample_idx, "token": token, "scene_token": scene["token"], "frame_idx": frame_idx,
             "timestamp": s["timestamp"] * 1e-6, "ego2global": _m(ego2global),
             "lidar": {"path": self._path(sd), "num_features": len(_POINT_FEATURES), "lidar2ego": _m(lidar2ego),
-                      "sensor2lidar": _m(fix)},
+                      "sensor2lidar": _m(fix), **self._num_points(sd)},
             "sweeps": sweeps, "cameras": cams,
             "scene_name": scene["name"], "location": location,
         }

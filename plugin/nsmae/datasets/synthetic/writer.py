@@ -337,7 +337,7 @@ def render_frame(config: SyntheticConfig, scene: int | Scene, frame: int, root: 
         "frame_idx": int(frame),
         "timestamp": t,
         "ego2global": _m(ego2global),
-        "lidar": {"path": lidar_path, "num_features": 5, "lidar2ego": _m(lidar2ego)},
+        "lidar": {"path": lidar_path, "num_features": 5, "num_points": int(len(points)), "lidar2ego": _m(lidar2ego)},
         "sweeps": sweeps,
         "cameras": cams,
         "annos": annos,
