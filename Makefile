@@ -52,7 +52,7 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 test-slow: setup
-	$(PY) -m pytest -q -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]  # 5: no slow tests collected yet
+	NSMAE_FUZZ_EXAMPLES=$${NSMAE_FUZZ_EXAMPLES:-2000} $(PY) -m pytest -q -m "slow or fuzz" $(PYTEST_ARGS)
 
 bench: setup
 	@set -e; for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; echo "== $$b"; $(PY) "$$b"; done

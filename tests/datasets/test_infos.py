@@ -425,6 +425,7 @@ _mutation = st.one_of(
 
 
 @FUZZ
+@pytest.mark.fuzz
 @given(kitti=st.booleans(), mutation=_mutation)
 def test_fuzz_info_loader(tmp_path_factory, kitti, mutation):
     """Truncated, byte-flipped or retyped valid infos load, or fail with a DataError naming the file (and the field

@@ -284,6 +284,7 @@ _corruption = st.fixed_dictionaries({
 
 
 @FUZZ
+@pytest.mark.fuzz
 @given(case=_corruption)
 def test_fuzz_point_file_reader(tmp_path_factory, case):
     """A corrupted valid file gives the original's intact rows (and the model's rows for the flipped ones) or a
@@ -335,6 +336,7 @@ def test_fuzz_point_file_reader(tmp_path_factory, case):
 
 
 @FUZZ
+@pytest.mark.fuzz
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 12), cut=st.integers(0, 400))
 def test_fuzz_read_point_file_never_reads_past_a_cut(tmp_path_factory, seed, n, cut):
     """The structural reader alone: a prefix of a valid .bin / .npy / .pcd is its whole rows or a DataError."""
