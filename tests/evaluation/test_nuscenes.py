@@ -21,7 +21,7 @@ from nsmae.evaluation.nuscenes import (
     submission_boxes,
 )
 from nsmae.registry import METRICS
-from nsmae.structures import CLASSES, lidar_boxes_to_nusc
+from nsmae.structures import ATTRIBUTES, CLASSES, lidar_boxes_to_nusc
 
 ATTR = {"car": "vehicle.parked", "truck": "vehicle.moving", "bus": "vehicle.stopped", "trailer": "vehicle.parked",
         "construction_vehicle": "vehicle.parked", "pedestrian": "pedestrian.moving", "motorcycle": "cycle.with_rider",
@@ -193,8 +193,9 @@ def test_empty_predictions_give_zeros():
     m = evaluate_nuscenes(gt, make_pred({"a": [], "b": []}))
     assert m["mAP"] == 0.0 and m["NDS"] == 0.0
     assert m["tp_errors"] == {k: 1.0 for k in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")}
-    # Samples may also be left out of the submission.
-    assert evaluate_nuscenes(gt, make_pred({}))["NDS"] == 0.0
+    # Every sample must be in the submission, as the devkit requires (an empty list where nothing was detected).
+    with pytest.raises(DataError, match=r"'results' lacks 1 of the 2 samples of the ground truth \('b'\)"):
+        evaluate_nuscenes(gt, make_pred({"a": []}))
 
 
 def test_nds_formula():
@@ -240,11 +241,13 @@ def _valid():
     (lambda p: p["results"]["s"][0].update(velocity=[math.inf, 0.0]), r"box 0, field 'velocity'.*finite"),
     (lambda p: p["results"]["s"][0].update(detection_score=math.nan), r"box 0, field 'detection_score'"),
     (lambda p: p["results"]["s"][0].pop("size"), r"sample 's', box 0, field 'size': missing"),
-    (lambda p: p["results"]["s"][0].update(size=[1.0, 2.0]), r"field 'size': must be a list of 3 numbers"),
-    (lambda p: p["results"]["s"][0].update(size=[1.0, 0.0, 2.0]), r"field 'size': sizes must be > 0"),
+    (lambda p: p["results"]["s"][0].update(size=[1.0, 2.0]),
+     r"field 'size': got \[1.0, 2.0\] \(2 elements\); expected a list of 3 numbers"),
+    (lambda p: p["results"]["s"][0].update(size=[1.0, 0.0, 2.0]),
+     r"field 'size': got \[1.0, 0.0, 2.0\]; expected 3 sizes > 0"),
     (lambda p: p["results"]["s"][0].update(attribute_name="flying"), r"field 'attribute_name'.*flying"),
     (lambda p: p["results"]["s"][0].update(sample_token="t"), r"field 'sample_token'"),
-    (lambda p: p["results"]["s"].extend([box("s", 9, 9, score=0.1)] * 499), r"has 501 boxes; at most 500"),
+    (lambda p: p["results"]["s"].extend([box("s", 9, 9, score=0.1)] * 499), r"has 501 boxes; expected at most 500"),
 ])
 def test_bad_predictions_raise(mutate, match):
     gt, pred = _valid()
@@ -384,7 +387,9 @@ def random_box_sets(seed: int, n_samples: int = 30, noise: float = 1.2):
     """Random GT and noisy predictions over all classes, with ties, NaN GT velocities, empty attributes,
     zero-point GT, tilted boxes and boxes beyond the class ranges."""
     rng = np.random.default_rng(seed)
-    attrs = ["", "vehicle.moving", "vehicle.parked", "pedestrian.moving", "cycle.with_rider"]
+    family = {"motorcycle": "cycle.", "bicycle": "cycle.", "pedestrian": "pedestrian.", "barrier": "-",
+              "traffic_cone": "-"}
+    valid = {n: [""] + [a for a in ATTRIBUTES if a.startswith(family.get(n, "vehicle."))] for n in CLASSES}
     gt, pred, ego = {}, {}, {}
     for s in range(n_samples):
         t = f"sample{s}"
@@ -397,7 +402,7 @@ def random_box_sets(seed: int, n_samples: int = 30, noise: float = 1.2):
             b = {"sample_token": t, "translation": (e + [*rng.uniform(-60, 60, 2), rng.normal()]).tolist(),
                  "size": rng.uniform(0.3, 5, 3).tolist(), "rotation": (q / np.linalg.norm(q)).tolist(),
                  "velocity": rng.normal(0, 3, 2).tolist() if rng.random() > 0.1 else [math.nan, math.nan],
-                 "detection_name": name, "attribute_name": str(rng.choice(attrs)),
+                 "detection_name": name, "attribute_name": str(rng.choice(valid[name])),
                  "num_pts": int(rng.integers(0, 4))}
             g_list.append(b)
             for _ in range(int(rng.integers(0, 3))):  # detections of this object, some duplicated
@@ -408,15 +413,15 @@ def random_box_sets(seed: int, n_samples: int = 30, noise: float = 1.2):
                     "size": (np.asarray(b["size"]) * rng.uniform(0.7, 1.3, 3)).tolist(),
                     "rotation": (q2 / np.linalg.norm(q2)).tolist(),
                     "velocity": rng.normal(0, 3, 2).tolist(),
-                    "detection_name": name if rng.random() > 0.1 else str(rng.choice(CLASSES)),
+                    "detection_name": (p_name := name if rng.random() > 0.1 else str(rng.choice(CLASSES))),
                     "detection_score": float(np.round(rng.random(), 1)),  # many ties
-                    "attribute_name": str(rng.choice(attrs))})
+                    "attribute_name": str(rng.choice(valid[p_name]))})
         for _ in range(int(rng.integers(0, 10))):  # false positives
             q = rng.normal(size=4)
             p_list.append({"sample_token": t, "translation": (e + rng.uniform(-55, 55, 3)).tolist(),
                            "size": rng.uniform(0.3, 5, 3).tolist(), "rotation": (q / np.linalg.norm(q)).tolist(),
-                           "velocity": rng.normal(0, 3, 2).tolist(), "detection_name": str(rng.choice(CLASSES)),
-                           "detection_score": float(rng.random()), "attribute_name": str(rng.choice(attrs))})
+                           "velocity": rng.normal(0, 3, 2).tolist(), "detection_name": (fp := str(rng.choice(CLASSES))),
+                           "detection_score": float(rng.random()), "attribute_name": str(rng.choice(valid[fp]))})
         gt[t], pred[t] = g_list, p_list
     return ({"samples": {t: {"ego_translation": ego[t]} for t in gt}, "results": gt},
             {"meta": {}, "results": pred})

@@ -43,7 +43,7 @@ the Velodyne frame: no calibration is applied.)
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,11 +53,17 @@ import torch
 from nsmae.errors import DataError
 from nsmae.evaluation.base import BaseMetric
 from nsmae.evaluation.kitti.format import DIFFICULTIES, KITTI_METRICS, MIN_OVERLAPS, kitti_annos, write_kitti_labels
+from nsmae.evaluation.validate import InputProblems, describe, number_type_ok
 from nsmae.ops.box_iou import box_iou_3d, box_overlap_bev
 from nsmae.registry import METRICS
-from nsmae.structures import KITTI_CLASSES, check_kitti_anno, kitti_to_nsmae_boxes
+from nsmae.structures import KITTI_CLASSES, check_kitti_anno, kitti_to_nsmae_boxes, to_numpy
 
-__all__ = ["KittiMetric", "evaluate_kitti"]
+__all__ = ["KITTI_TYPES", "KittiMetric", "check_kitti_annos", "evaluate_kitti"]
+
+#: The object types of KITTI label files (the devkit's readme); the evaluation compares them in lower case.
+KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+_TYPES_LOWER = [t.lower() for t in KITTI_TYPES]
+_NUMERIC_KEYS = ("truncated", "occluded", "alpha", "bbox", "dimensions", "location", "rotation_y", "score")
 
 _MIN_HEIGHT = (40, 25, 25)  # px, per difficulty
 _MAX_OCCLUSION = (0, 1, 2)
@@ -127,6 +133,106 @@ def _frame_overlaps(
             values[keep] = box_iou_3d(a, b, aligned=True).numpy()
     splits = np.split(values, np.cumsum(pairs)[:-1])
     return [v.reshape(d, g) for v, d, g in zip(splits, n_dt, n_gt)]
+
+
+# ---------------------------------------------------------------------------------- validation
+def _type_problem(value: Any) -> str | None:
+    """What is wrong with the element types of an annotation's numeric field, or None.
+
+    ``astype(float64)`` turns the strings ``"1"`` and the booleans of a hand-made annotation into numbers
+    without a word, so the types are checked first: a NumPy array or tensor by its dtype, a (nested) list by
+    the set of its elements' types.
+    """
+    if isinstance(value, (list, tuple)):
+        try:
+            items = np.asarray(value, dtype=object).ravel().tolist()
+        except ValueError:  # ragged: the shape check says so
+            return None
+        bad = [v for v in items if not number_type_ok(type(v))]
+        if not bad:
+            return None
+        return f"got {describe(value)}, whose element {describe(bad[0], kind=True)} is not a number; expected numbers"
+    arr = to_numpy(value, None)
+    if arr.dtype.kind in "iuf":
+        return None
+    if arr.dtype.kind == "O":
+        return _type_problem(arr.tolist())
+    shown = describe(arr.ravel()[:4].tolist()) + ("..." if arr.size > 4 else "")
+    return f"got {shown} of dtype {arr.dtype}; expected numbers, not strings or booleans"
+
+
+def check_kitti_annos(
+    annos: Sequence[Any],
+    prediction: bool,
+    where: Callable[[int], str],
+    locate: Callable[[int, int], str] | None = None,
+    problems: InputProblems | None = None,
+) -> list[dict[str, np.ndarray]] | None:
+    """Validate frames of KITTI labels; every problem is noted, not just the first.
+
+    On top of :func:`nsmae.structures.check_kitti_anno` (keys, shapes, finite values), as the devkit's
+    reader needs them: numeric fields hold numbers (not strings or booleans), ``name`` is a KITTI object type
+    (:data:`KITTI_TYPES`, any case as the evaluation compares them; a prediction is never ``DontCare``), the
+    ``dimensions`` (h, w, l) of every object but a ``DontCare`` region are > 0, and a prediction's score is
+    above the devkit's no-detection value (-1e7), below which a detection would silently not count. Scores
+    need not be in [0, 1]: the KITTI devkit only ranks them.
+
+    Args:
+        annos: one annotation per frame (the :func:`nsmae.structures.read_kitti_label` layout).
+        prediction: detections (``score`` needed) or ground truth.
+        where: frame index -> how messages name the frame (a file, ``dt_annos[3]``).
+        locate: (frame index, object row) -> how messages name an object (``path:line``); default
+            ``"<where>, object <row>"``.
+        problems: where to note problems; None raises them here.
+    Returns:
+        The checked annotations (float64 / int64 / str arrays), or None when a problem was noted.
+    """
+    own = problems is None
+    problems = InputProblems("the KITTI labels") if problems is None else problems
+    before = problems.total
+    locate = locate or (lambda i, r: f"{where(i)}, object {r}")
+    checked: list[dict[str, np.ndarray] | None] = []
+    for i, anno in enumerate(annos):
+        bad_types = False
+        if isinstance(anno, Mapping):
+            for key in _NUMERIC_KEYS:
+                problem = _type_problem(anno[key]) if key in anno else None
+                if problem:
+                    problems.add(f"{where(i)}: field {key!r}: {problem}")
+                    bad_types = True
+        try:
+            checked.append(None if bad_types else check_kitti_anno(anno, where(i), prediction=prediction))
+        except DataError as e:
+            problems.add(str(e))
+            checked.append(None)
+    good = [i for i, a in enumerate(checked) if a is not None]
+    if good:
+        frame = np.concatenate([np.full(len(checked[i]["name"]), i) for i in good])
+        row = np.concatenate([np.arange(len(checked[i]["name"])) for i in good])
+        names = np.concatenate([checked[i]["name"] for i in good]).astype(str)
+        lower = np.char.lower(names)
+        dims = np.concatenate([checked[i]["dimensions"] for i in good]).reshape(-1, 3)
+        unknown = ~np.isin(lower, _TYPES_LOWER) | ((lower == "dontcare") if prediction else False)
+        bad_dims = ~unknown & (lower != "dontcare") & ~(dims > 0).all(1)
+        for j in np.flatnonzero(unknown).tolist():
+            what = (f"{describe(str(names[j]))}, an unlabelled region of the ground truth, not a detection"
+                    if lower[j] == "dontcare" else f"{describe(str(names[j]))}, not a KITTI object type")
+            kinds = [t for t in KITTI_TYPES if not (prediction and t == "DontCare")]
+            problems.add(f"{locate(int(frame[j]), int(row[j]))}: field 'name' (the type, column 1) is {what}; "
+                         f"expected one of {kinds} (any case)")
+        for j in np.flatnonzero(bad_dims).tolist():
+            problems.add(f"{locate(int(frame[j]), int(row[j]))}: field 'dimensions' (height, width, length: columns "
+                         f"9-11) is {describe(dims[j].tolist())}; expected sizes > 0 in metres")
+        if prediction:
+            scores = np.concatenate([checked[i]["score"] for i in good])
+            for j in np.flatnonzero(scores <= _NO_DETECTION).tolist():
+                problems.add(f"{locate(int(frame[j]), int(row[j]))}: field 'score' (column 16) is {scores[j]:g}; "
+                             f"expected a score above {_NO_DETECTION:g}, the devkit's value for no detection")
+    if problems.total > before:
+        if own:
+            problems.raise_if_any()
+        return None
+    return checked
 
 
 # ------------------------------------------------------------------------------------ matching
@@ -306,6 +412,9 @@ def evaluate_kitti(
 
     Returns:
         ``{class: {"bbox": [easy, moderate, hard], "bev": [...], "3d": [...]}}``.
+    Raises:
+        DataError: the frame counts differ, an unknown class, or malformed annotations
+            (:func:`check_kitti_annos`: every problem of every frame in one error).
     """
     if len(gt_annos) != len(dt_annos):
         raise DataError(
@@ -314,8 +423,10 @@ def evaluate_kitti(
     unknown = [c for c in classes if c not in MIN_OVERLAPS]
     if unknown:
         raise DataError(f"evaluate_kitti: unknown classes {unknown}; supported: {sorted(MIN_OVERLAPS)}")
-    gts = [check_kitti_anno(a, f"gt_annos[{i}]", prediction=False) for i, a in enumerate(gt_annos)]
-    dts = [check_kitti_anno(a, f"dt_annos[{i}]", prediction=True) for i, a in enumerate(dt_annos)]
+    problems = InputProblems("gt_annos and dt_annos")
+    gts = check_kitti_annos(gt_annos, False, lambda i: f"gt_annos[{i}]", problems=problems)
+    dts = check_kitti_annos(dt_annos, True, lambda i: f"dt_annos[{i}]", problems=problems)
+    problems.raise_if_any()
     relevant = {c.lower() for c in classes} | {
         _NEIGHBOUR[c.lower()] for c in classes if c.lower() in _NEIGHBOUR
     }
@@ -375,14 +486,16 @@ class KittiMetric(BaseMetric):
             )
         names = batch.get("sample_token", batch.get("sample_idx"))
         names = names.tolist() if hasattr(names, "tolist") else names  # sample_idx may be a tensor
-        for i, (gt, dt) in enumerate(zip(gts, kitti_annos(batch, predictions, self.classes))):
-            self.results.append(
-                {
-                    "name": str(names[i]) if names is not None else str(len(self.results)),
-                    "gt": check_kitti_anno(gt, f"batch[{self.gt_key!r}][{i}]", prediction=False),
-                    "dt": check_kitti_anno(dt, f"predictions[{i}]", prediction=True),
-                }
-            )
+        names = [str(n) for n in names] if names is not None else [str(len(self.results) + i) for i in range(len(gts))]
+        problems = InputProblems(f"KittiMetric: the batch of samples {names}")
+        gt_checked = check_kitti_annos(gts, False, lambda i: f"KittiMetric: sample {names[i]!r}, "
+                                       f"batch[{self.gt_key!r}][{i}]", problems=problems)
+        dt_checked = check_kitti_annos(kitti_annos(batch, predictions, self.classes), True,
+                                       lambda i: f"KittiMetric: sample {names[i]!r}, predictions[{i}]",
+                                       problems=problems)
+        problems.raise_if_any()
+        for name, gt, dt in zip(names, gt_checked, dt_checked):
+            self.results.append({"name": name, "gt": gt, "dt": dt})
 
     def compute_metrics(self, results: list) -> dict[str, float]:
         ap = evaluate_kitti([r["gt"] for r in results], [r["dt"] for r in results], self.classes)

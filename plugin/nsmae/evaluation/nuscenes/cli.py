@@ -3,8 +3,11 @@
     python -m nsmae.evaluation.nuscenes --gt gt.json --pred pred.json [--out metrics.json] [--config cfg.json]
 
 ``data_tools/nuscenes_gt.py`` writes the ground truth from an info file. Prints
-:func:`~nsmae.evaluation.nuscenes.format.format_table` and writes the metrics JSON (NaN as null); bad
-input is one line on stderr and exit status 2.
+:func:`~nsmae.evaluation.nuscenes.format.format_table` and writes the metrics JSON (NaN as null). Both files
+are validated as the devkit does (:func:`~nsmae.evaluation.nuscenes.format.parse_evaluation_input`; the
+submission needs its ``meta`` block and a result, maybe empty, for every sample of the ground truth), and
+every problem is reported at once: bad input is one line on stderr (or, for several problems, a head line and
+one line per problem, the first 20 listed) and exit status 2, as argparse exits for bad arguments.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import Any
 from nsmae.errors import DataError, NsmaeError
 from nsmae.evaluation.nuscenes.format import format_table
 from nsmae.evaluation.nuscenes.metric import evaluate_nuscenes
+from nsmae.evaluation.validate import cli_error_text
 from nsmae.fileio import atomic_write_json
 
 __all__ = ["main"]
@@ -53,11 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         config = _load_json(args.config, "config") if args.config else None
-        metrics = evaluate_nuscenes(_load_json(args.gt, "ground truth"), _load_json(args.pred, "predictions"), config)
+        metrics = evaluate_nuscenes(_load_json(args.gt, "ground truth"), _load_json(args.pred, "predictions"), config,
+                                    gt_source=args.gt, pred_source=args.pred, require_meta=True)
         print(format_table(metrics))
         if args.out:
             _write_json_atomic(args.out, metrics)
     except NsmaeError as e:
-        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(cli_error_text(e), file=sys.stderr)
         return 2
     return 0

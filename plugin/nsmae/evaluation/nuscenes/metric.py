@@ -52,8 +52,7 @@ from nsmae.evaluation.nuscenes.format import (
     TP_METRICS,
     TP_SHORT_NAMES,
     BoxSet,
-    parse_boxes,
-    parse_gt_samples,
+    parse_evaluation_input,
     submission,
     submission_boxes,
 )
@@ -286,13 +285,16 @@ def _calc_tp(md: dict[str, np.ndarray], min_recall: float, metric: str) -> float
 
 
 # --------------------------------------------------------------------------- evaluation
-def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None) -> dict[str, Any]:
+def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None, *, gt_source: str = "ground truth",
+                      pred_source: str = "predictions", require_meta: bool = False) -> dict[str, Any]:
     """nuScenes detection metrics of a submission (see the module docstring for formats and rules).
 
     Args:
         gt: ground truth ``{"samples": {token: {"ego_translation": [x, y, z]}}, "results": {token: [box]}}``.
-        pred: submission ``{"meta": ..., "results": {token: [box]}}``.
+        pred: submission ``{"meta": ..., "results": {token: [box]}}``, with every sample of ``gt``.
         config: keys of :data:`DETECTION_CVPR_2019` to override (None: the official config).
+        gt_source, pred_source: how the error messages name the two inputs (the command line: their files).
+        require_meta: the submission must have its ``meta`` block (the command line: a file for the devkit).
     Returns:
         A JSON-able dict (NaN where the devkit defines none; write it as null)::
 
@@ -309,16 +311,13 @@ def evaluate_nuscenes(gt: Mapping, pred: Mapping, config: Mapping | None = None)
         Errors are in metres (trans), 1 - IoU (scale), radians (orient), m/s
         (vel) and 1 - accuracy (attr); APs are fractions in [0, 1].
     Raises:
-        DataError: malformed input (the message names the sample, box and field).
+        DataError: malformed input: an :class:`~nsmae.evaluation.validate.InputDataError` listing every problem
+            of both inputs (each names the input, the sample, box, field, value and what was expected).
         ConfigError: a bad ``config``.
     """
     cfg = _resolve_config(config)
-    sample_index, ego_xy = parse_gt_samples(gt)
-    if not isinstance(pred, Mapping) or "results" not in pred:
-        raise DataError("predictions: must be a dict with the key 'results' (sample_token -> list of boxes), "
-                        "the nuScenes submission format")
-    gt_boxes = parse_boxes(gt["results"], "ground truth", sample_index, ego_xy, True, None)
-    pred_boxes = parse_boxes(pred["results"], "predictions", sample_index, ego_xy, False, cfg["max_boxes_per_sample"])
+    gt_boxes, pred_boxes = parse_evaluation_input(gt, pred, cfg["max_boxes_per_sample"], gt_source, pred_source,
+                                                  require_meta)
 
     class_range = np.array([cfg["class_range"][n] for n in CLASSES])
     gt_boxes = gt_boxes.subset((gt_boxes.ego_dist < class_range[gt_boxes.cls]) & (gt_boxes.num_pts != 0))
@@ -471,6 +470,9 @@ class NuScenesMetric(BaseMetric):
     def compute_metrics(self, results: list) -> dict[str, float]:
         if self.format_only:
             return {}
+        if not results:
+            raise DataError("NuScenesMetric: no samples were evaluated (is the evaluation split empty?); the nuScenes "
+                            "metrics of zero samples are undefined")
         gt: dict[str, dict] = {"samples": {}, "results": {}}
         pred: dict[str, dict] = {"results": {}}
         for r in self._unique(results):
@@ -478,7 +480,9 @@ class NuScenesMetric(BaseMetric):
             gt["samples"][token] = {"ego_translation": r["ego_translation"]}
             gt["results"][token] = r["gt"]
             pred["results"][token] = r["pred"]
-        return flatten_nuscenes_metrics(evaluate_nuscenes(gt, pred, self.config))
+        metrics = evaluate_nuscenes(gt, pred, self.config, gt_source="NuScenesMetric: batch['gt_nusc_boxes']",
+                                    pred_source="NuScenesMetric: the detector's submission boxes")
+        return flatten_nuscenes_metrics(metrics)
 
     def format_results(self, results: list, out: str | os.PathLike) -> str:
         """Write the submission JSON of ``results`` as ``<stem>_nusc.json`` beside ``out``; returns a note."""
