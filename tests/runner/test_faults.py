@@ -82,7 +82,7 @@ def test_sgd_at_lr_1000_stops_with_the_reason_in_the_log_and_only_finite_checkpo
     with pytest.raises(DivergenceError) as info:
         Runner(_cfg(path, work)).train()
     log = _log_text(work)
-    assert type(info.value).__name__ in log and "stopped at epoch" in log
+    assert type(info.value).__name__ in log and "stopped in epoch" in log
     assert "finished at" not in log
     ckpts = sorted(work.glob("*.pth"))
     assert all(_all_finite(p) for p in ckpts)  # never a checkpoint with a non-finite tensor
@@ -345,3 +345,15 @@ def test_custom_import_that_raises_or_does_not_parse_is_a_config_error(tmp_path,
 def test_bad_numbers_in_the_config_are_config_errors(tmp_path, write_toy_config, over, message):
     with pytest.raises(ConfigError, match=message):
         Runner(_cfg(write_toy_config(**over), tmp_path / "w")).train()
+
+
+def test_test_py_refuses_a_checkpoint_with_non_finite_buffers(tmp_path, write_toy_config):
+    # A file written before the guard existed (the campaign's: BatchNorm running_var = inf gave mAP 0, no warning).
+    path = write_toy_config(model=dict(type="_FaultMLP"), train_cfg=dict(max_epochs=1))
+    Runner(_cfg(path, tmp_path / "w")).train()
+    ckpt = torch.load(tmp_path / "w" / "latest.pth", weights_only=True)
+    ckpt["state_dict"]["net.1.running_var"][0] = float("inf")
+    del ckpt["meta"]["checksum"]
+    torch.save(ckpt, tmp_path / "old.pth")
+    with pytest.raises(CheckpointError, match=r"old.pth holds non-finite weights or buffers \(net.1.running_var\)"):
+        Runner(_cfg(path, tmp_path / "t")).test(tmp_path / "old.pth")

@@ -359,9 +359,9 @@ class Runner:
         bad = _non_finite_tensors(self.model.state_dict())
         if bad:
             raise DivergenceError(
-                f"refusing to write a checkpoint at epoch {self.epoch}, iteration {self.iter}: the model holds "
-                f"non-finite tensors ({', '.join(bad[:8])}{', ...' if len(bad) > 8 else ''}); the last checkpoint "
-                f"written stays latest.pth")
+                f"refusing to write a checkpoint after epoch {self.epoch}, iteration {self.iter}: the model holds "
+                f"non-finite tensors ({', '.join(bad[:8])}{', ...' if len(bad) > 8 else ''}); "
+                f"{self._last_good()}")
         ckpt = {
             "meta": {
                 "epoch": self.epoch,
@@ -498,11 +498,8 @@ class Runner:
             elif isinstance(e, Exception):
                 detail = str(e) if isinstance(e, NsmaeError) else "".join(traceback.format_exception(e)).rstrip()
                 self.logger.error(f"{type(e).__name__}: {detail}")
-            latest = self.work_dir / "latest.pth"
-            self.logger.error(
-                f"stopped at epoch {self.epoch}, iteration {self.iter} by {type(e).__name__}; "
-                + (f"latest.pth is the last good checkpoint ({_ckpt_position(latest)})" if latest.is_file()
-                   else "no checkpoint was written"))
+            self.logger.error(f"stopped in epoch {self.epoch + 1} after {self.iter} iterations by {type(e).__name__}; "
+                              f"{self._last_good()}")
             raise
         else:
             self.logger.info(f"finished at epoch {self.epoch}, iteration {self.iter}; outputs in {self.work_dir}")
@@ -634,7 +631,7 @@ class Runner:
                 f"{', ...' if len(bad) > 8 else ''})" if bad else f"a gradient norm beyond float range ({float(norm)})")
         raise DivergenceError(
             f"training diverged at {self._where(batch)}: {what}; the step was not taken. Lower the learning rate "
-            f"or enable optim_wrapper.clip_grad; latest.pth is the last good checkpoint")
+            f"or enable optim_wrapper.clip_grad; {self._last_good()}")
 
     def _check_state(self, batch: Mapping) -> None:
         """Stop when a parameter or buffer (e.g. a BatchNorm running_var) became non-finite."""
@@ -642,13 +639,23 @@ class Runner:
                    if t.is_floating_point()]
         if not tensors or bool(torch.isfinite(nn.utils.get_total_norm(tensors, foreach=True))):
             return
-        bad = _non_finite_tensors(self.model.state_dict())
-        if not bad:  # finite, but so large their norm overflows: diverged just the same
-            bad = ["(values beyond 1e19: the norm of the weights overflows float32)"]
+        state = self.model.state_dict()
+        bad = _non_finite_tensors(state)
+        if bad:
+            what = f"non-finite values in {', '.join(bad[:8])}{', ...' if len(bad) > 8 else ''}"
+        else:  # finite, but so large that their norm overflows float32: diverged just the same
+            big = sorted(((float(v.detach().abs().max()), k) for k, v in state.items()
+                          if isinstance(v, torch.Tensor) and v.is_floating_point() and v.numel()), reverse=True)[:3]
+            what = "values so large their norm overflows float32: " + ", ".join(f"{k} (max |x| {m:.3g})"
+                                                                               for m, k in big)
         raise DivergenceError(
-            f"training diverged at {self._where(batch)}: the model holds non-finite values in {', '.join(bad[:8])}"
-            f"{', ...' if len(bad) > 8 else ''}. Lower the learning rate or enable optim_wrapper.clip_grad; "
-            f"latest.pth is the last good checkpoint")
+            f"training diverged at {self._where(batch)}: the model holds {what}. Lower the learning rate or enable "
+            f"optim_wrapper.clip_grad; {self._last_good()}")
+
+    def _last_good(self) -> str:
+        latest = self.work_dir / "latest.pth"
+        return (f"latest.pth is the last good checkpoint ({_ckpt_position(latest)})" if latest.is_file()
+                else "no checkpoint was written yet")
 
     def _warn_untrained(self, model: nn.Module) -> None:
         """Once per run, after the first backward: name the trainable parameters no loss reached.
@@ -711,7 +718,7 @@ class Runner:
             raise NonFiniteLossError(
                 f"{what} at epoch {self.epoch + 1}, iteration {self.iter + 1} (rank {self.rank}): "
                 f"terms {terms}; samples {_sample_ids(batch)}. Lower the learning rate, enable clip_grad, or check "
-                f"these samples; latest.pth is the last good checkpoint."
+                f"these samples; {self._last_good()}."
             )
         hist.append(total_f)
         values = {k: float(v.detach().float()) for k, v in log_vars.items()}
@@ -998,7 +1005,7 @@ def _non_finite_tensors(state: Mapping) -> list[str]:
 def _ckpt_position(path: Path) -> str:
     try:
         meta = load_checkpoint_file(path).get("meta") or {}
-        return f"epoch {meta.get('epoch')}, iteration {meta.get('iter')}"
+        return f"after epoch {meta.get('epoch')}, iteration {meta.get('iter')}"
     except CheckpointError as e:
         return f"unreadable: {e}"
 
