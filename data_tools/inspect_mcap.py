@@ -1,6 +1,6 @@
 """List what an MCAP log holds, to write the topic config of an ``McapDataset``.
 
-    python data_tools/inspect_mcap.py FILE [--json] [--no-decode] [--config-out my_log.py]
+    python data_tools/inspect_mcap.py FILE [--json] [--no-decode] [--verify] [--config-out my_log.py]
 
 Prints the file's profile and writer library, whether it has a summary (or where it is truncated), every topic
 with its schema, message encoding, message count, rate and log-time span, the layout of the first message of each
@@ -11,6 +11,8 @@ messages; each image topic paired with the camera-info topic of its namespace) t
 sensor body frame when the clouds' frame is a rotated child of it in the TF tree, the intensity scale measured on
 the first cloud, only the features the shipped models read, and a range and voxel size from the points' extent.
 ``--json`` prints the same as one JSON object; ``--config-out`` writes a pre-training config for the file.
+A damaged file (index records, corrupt chunks: :class:`~nsmae.datasets.mcap.reader.DamageReport`) is reported with
+what it lost per topic; ``--verify`` decompresses every chunk and checks its CRC instead of trusting the summary.
 """
 
 from __future__ import annotations
@@ -202,13 +204,31 @@ def _common(a: str, b: str) -> str:
     return "/".join(out)
 
 
-def inspect(path: str, decode: bool = True) -> dict:
+def check_path(path: str) -> None:
+    """Raise an NsmaeError that says what ``path`` is when it is no file: missing, or a directory (listing the
+    ``.mcap`` files in it, to pass one of them)."""
+    p = Path(path)
+    if p.is_file():
+        return
+    if not p.is_dir():
+        raise NsmaeError(f"{path} does not exist")
+    logs = sorted(q.name for q in p.iterdir() if q.suffix == ".mcap" and q.is_file())
+    if not logs:
+        raise NsmaeError(f"{path} is a directory with no .mcap file in it; give the path of an .mcap file")
+    shown = ", ".join(logs[:5]) + (f" and {len(logs) - 5} more" if len(logs) > 5 else "")
+    raise NsmaeError(f"{path} is a directory, not an MCAP file; it holds {len(logs)} .mcap file"
+                     f"{'s' if len(logs) > 1 else ''} ({shown}): pass one, e.g. "
+                     f"python data_tools/inspect_mcap.py {p / logs[0]}")
+
+
+def inspect(path: str, decode: bool = True, verify: bool = False) -> dict:
     """Everything ``inspect_mcap.py`` prints, as a dict."""
     from nsmae.datasets.mcap.decoders import schema_kind
     from nsmae.datasets.mcap.reader import McapIndex
     from nsmae.datasets.mcap.tf_tree import read_tf_tree
 
-    ix = McapIndex(path, cache="beside")
+    check_path(path)
+    ix = McapIndex(path, cache="beside", verify=verify)
     topics = ix.topic_summary()
     for t in topics:
         t["kind"] = schema_kind(t["schema"]) if t["schema"] else None
@@ -230,7 +250,9 @@ def inspect(path: str, decode: bool = True) -> dict:
         "compression": sorted(set(ix.chunk_compression.tolist())), "messages": len(ix),
         "start": int(ix.msg_log_time.min()) if len(ix) else None,
         "end": int(ix.msg_log_time.max()) if len(ix) else None,
-        "truncation": str(ix.truncation) if ix.truncation else None, "topics": topics, "layouts": layouts,
+        "truncation": str(ix.truncation) if ix.truncation else None,
+        "damage": str(ix.damage) if ix.damage else None,
+        "lost_by_topic": dict(ix.damage.lost_by_topic) if ix.damage else {}, "topics": topics, "layouts": layouts,
         "tf_tree": tree_text, "frames": frames, "suggested_config": _suggest(topics, layouts, tree),
     }
 
@@ -245,6 +267,8 @@ def render(r: dict) -> str:
              f"  {r['messages']} messages in {r['chunks']} chunks ({comp}), log time {_time(r['start'])} .. "
              f"{_time(r['end'])} UTC{span}",
              f"  summary section: {how}"]
+    if r.get("damage"):
+        lines.append(f"  DAMAGED: {r['damage']}")
     if r["truncation"]:
         lines.append(f"  TRUNCATED: {r['truncation']}")
     lines.append("")
@@ -317,6 +341,8 @@ def config_text(r: dict, base: Path = PRETRAIN_CONFIG) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("file", help="the .mcap file")
+    p.add_argument("--verify", action="store_true", help="decompress every chunk and check its CRC (an integrity "
+                   "check: slower; the summary's indexes are not trusted)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     p.add_argument("--no-decode", action="store_true", help="only the index: no message layouts or TF tree")
     p.add_argument("--config-out", metavar="PY", help="also write a lidar pre-training config for this file (the "
@@ -324,9 +350,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR, format="%(message)s")
     try:
-        if not Path(args.file).is_file():
-            raise NsmaeError(f"{args.file} does not exist")
-        r = inspect(args.file, decode=not args.no_decode)
+        r = inspect(args.file, decode=not args.no_decode, verify=args.verify)
     except NsmaeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,4 +1,6 @@
-"""McapIndex: random access equals the mcap library's own reading; files without a summary; truncation."""
+"""McapIndex: random access equals the mcap library's own reading; files without a summary; truncation.
+
+Faults (damaged indexes, corrupt chunks, stale caches, a fuzz) are in ``test_reader_faults.py``."""
 
 import numpy as np
 import pytest
@@ -75,10 +77,12 @@ def test_file_without_summary_is_scanned_once_and_cached_beside(tmp_path):
     again = McapIndex(p)
     assert again.loaded_from_cache
     assert sorted(_mine(again), key=lambda m: m[1]) == msgs
-    p.write_bytes(p.read_bytes())  # a rewritten file (new mtime) is indexed again
     import os
     os.utime(p, ns=(again.mtime_ns + 10 ** 9, again.mtime_ns + 10 ** 9))
-    assert not McapIndex(p).loaded_from_cache
+    assert McapIndex(p).loaded_from_cache  # keyed by content: a copy or a touch keeps the cache
+    _write_plain(p, indexes=IndexType.NONE, n=41)  # other content: indexed again
+    fresh = McapIndex(p)
+    assert not fresh.loaded_from_cache and len(fresh) == 41
 
 
 def test_truncated_real_file_reads_what_is_intact(ouster_file, tmp_path, caplog):
@@ -103,6 +107,7 @@ def test_truncated_real_file_reads_what_is_intact(ouster_file, tmp_path, caplog)
     assert rep.chunk_time_range == (int(full.msg_log_time[full.msg_chunk == 1].min()),
                                     int(full.msg_log_time[full.msg_chunk == 1].max()))
     assert f"truncated at byte {c2} of {cut}" in str(rep) and "lost from the cut chunk" in str(rep)
+    assert rep.cut_message["topic"] == "/os1_cloud_node/points" and ix.damage is None  # the sweep the cut went through
     # the dataset on the cut file: the second sweep is in the lost part, the first one is intact
     caplog.set_level("WARNING")
     ds = McapDataset(p, lidar=dict(topic="/os1_cloud_node/points", drop_invalid=False), index_cache=tmp_path / "c2")

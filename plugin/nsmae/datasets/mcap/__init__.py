@@ -25,13 +25,13 @@ from nsmae.datasets.mcap.decoders import (
     schema_kind,
     transform_matrix,
 )
-from nsmae.datasets.mcap.reader import ChannelInfo, McapIndex, SchemaInfo, TruncationReport
+from nsmae.datasets.mcap.reader import ChannelInfo, DamageReport, McapIndex, SchemaInfo, TruncationReport
 from nsmae.datasets.mcap.tf_tree import TfTree, slerp
 from nsmae.datasets.mcap.writer import ROS2_MSGDEFS, Ros2McapWriter, export_infos_to_mcap
 
 __all__ = [
     "McapDataset", "LidarConfig", "CameraConfig", "DEFAULT_FIELDS",
-    "McapIndex", "SchemaInfo", "ChannelInfo", "TruncationReport",
+    "McapIndex", "SchemaInfo", "ChannelInfo", "TruncationReport", "DamageReport",
     "ChannelDecoder", "PointCloud", "ImageMsg", "CameraInfo", "Transform", "image_to_rgb", "decode_compressed",
     "schema_kind", "transform_matrix",
     "TfTree", "slerp",
