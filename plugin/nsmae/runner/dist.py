@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import datetime
 import os
+import re
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -42,13 +44,17 @@ def init_dist(launcher: str, backend: str | None = None, timeout_s: int = 1800) 
 
     ``launcher='none'`` runs in one process (CUDA device 0 when available).
     ``launcher='pytorch'`` reads the environment ``torchrun`` sets (RANK,
-    WORLD_SIZE, LOCAL_RANK, MASTER_ADDR, MASTER_PORT); the backend is nccl when
-    CUDA is available and gloo otherwise, unless ``backend`` says otherwise.
+    WORLD_SIZE, LOCAL_RANK, MASTER_ADDR, MASTER_PORT) -- or, in a task that
+    SLURM's ``srun`` started without torchrun, derives it from SLURM's (see
+    :func:`slurm_env`); the backend is nccl when CUDA is available and gloo
+    otherwise, unless ``backend`` says otherwise.
     """
     if launcher == "none":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if launcher != "pytorch":
         raise ConfigError(f"--launcher must be 'none' or 'pytorch', got {launcher!r}")
+    if "RANK" not in os.environ and "SLURM_PROCID" in os.environ:
+        os.environ.update(slurm_env(os.environ))  # srun started one task per process: torchrun's variables from it
     missing = [k for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT") if k not in os.environ]
     if missing:
         raise ConfigError(
@@ -66,6 +72,34 @@ def init_dist(launcher: str, backend: str | None = None, timeout_s: int = 1800) 
     if not is_distributed():
         dist.init_process_group(backend=backend, timeout=datetime.timedelta(seconds=timeout_s))
     return device
+
+
+def first_host(nodelist: str) -> str:
+    """The first host of a SLURM node list: ``'gpu[03-05,09],cpu1'`` -> ``'gpu03'`` (what ``scontrol show
+    hostnames`` prints first, without needing scontrol on the compute node)."""
+    m = re.match(r"\s*([^,\[\s]+)(?:\[([^\]]+)\])?", nodelist or "")
+    if not m:
+        raise ConfigError(f"cannot read a host from the SLURM node list {nodelist!r}")
+    prefix, ranges = m.group(1), m.group(2)
+    return prefix + ranges.split(",")[0].split("-")[0] if ranges else prefix
+
+
+def slurm_env(env: Mapping[str, str]) -> dict[str, str]:
+    """torchrun's variables from an ``srun`` task's: RANK = SLURM_PROCID, WORLD_SIZE = SLURM_NTASKS,
+    LOCAL_RANK = SLURM_LOCALID, MASTER_ADDR = the first host of the step's (or job's) node list unless set,
+    MASTER_PORT = 20000 + SLURM_JOB_ID mod 20000 unless set (two jobs sharing a node get different ports)."""
+    missing = [k for k in ("SLURM_PROCID", "SLURM_NTASKS", "SLURM_LOCALID") if k not in env]
+    if missing:
+        raise ConfigError(f"a SLURM task without {', '.join(missing)}: start it with srun (one task per process), "
+                          f"or use torchrun")
+    nodes = env.get("SLURM_STEP_NODELIST") or env.get("SLURM_JOB_NODELIST") or env.get("SLURM_NODELIST")
+    if "MASTER_ADDR" not in env and not nodes:
+        raise ConfigError("a SLURM task with neither MASTER_ADDR nor SLURM_JOB_NODELIST: set MASTER_ADDR")
+    return {
+        "RANK": env["SLURM_PROCID"], "WORLD_SIZE": env["SLURM_NTASKS"], "LOCAL_RANK": env["SLURM_LOCALID"],
+        "MASTER_ADDR": env.get("MASTER_ADDR") or first_host(nodes),
+        "MASTER_PORT": env.get("MASTER_PORT") or str(20000 + int(env.get("SLURM_JOB_ID", "0")) % 20000),
+    }
 
 
 def destroy_dist() -> None:
