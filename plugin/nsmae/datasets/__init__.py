@@ -17,6 +17,7 @@ from nsmae.datasets.infos import (
 )
 from nsmae.datasets.mcap import McapDataset
 from nsmae.datasets.multimodal import MultiModalDataset, class_balanced_indices, label_subset
+from nsmae.datasets.sharded import ShardedDataset
 
 __all__ = [
     "SUPPORTED_VERSIONS",
@@ -27,6 +28,7 @@ __all__ = [
     "check_relative_path",
     "MultiModalDataset",
     "McapDataset",
+    "ShardedDataset",
     "class_balanced_indices", "label_subset",
     "build_collate",
     "default_collate",

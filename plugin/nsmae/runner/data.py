@@ -40,7 +40,23 @@ class ResumableDistributedSampler(DistributedSampler):
         self.start = start
 
     def __iter__(self) -> Iterator[int]:
-        indices = list(super().__iter__())
+        order = getattr(self.dataset, "epoch_order", None)
+        if self.shuffle and callable(order):
+            # A sharded dataset orders an epoch itself (shards, then frames within each, by (seed, epoch)), so a
+            # rank reads one shard at a time; the split across ranks is DistributedSampler's.
+            indices = [int(i) for i in order(self.seed, self.epoch)]
+            if len(indices) != len(self.dataset):
+                raise DataError(f"{type(self.dataset).__name__}.epoch_order gave {len(indices)} indices for "
+                                f"{len(self.dataset)} samples")
+            if not self.drop_last:
+                pad = self.total_size - len(indices)
+                if pad > 0:
+                    indices += (indices * math.ceil(pad / len(indices)))[:pad]
+            else:
+                indices = indices[: self.total_size]
+            indices = indices[self.rank:self.total_size:self.num_replicas]
+        else:
+            indices = list(super().__iter__())
         start, self.start = self.start, 0  # only the first epoch after a resume is partial
         return iter(indices[start:])
 
