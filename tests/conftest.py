@@ -16,6 +16,20 @@ def pytest_configure(config):
 
 
 @pytest.fixture(scope="session")
+def data_tool():
+    """``data_tool(name)``: the module of ``data_tools/<name>.py`` (scripts, not a package)."""
+    import importlib.util
+
+    def _load(name: str):
+        spec = importlib.util.spec_from_file_location(name, REPO / "data_tools" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return _load
+
+
+@pytest.fixture(scope="session")
 def synthetic_root(tmp_path_factory) -> Path:
     """A tiny generated dataset (2 scenes x 2 keyframes, 2 cameras, no sweeps): train = scene 0, val = scene 1."""
     from nsmae.datasets.synthetic import SyntheticConfig, generate_dataset

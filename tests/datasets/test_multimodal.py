@@ -304,14 +304,8 @@ def test_generated_infos_record_point_counts_and_a_cut_file_is_refused(tmp_path,
         ds[0]
 
 
-def test_visualize_dataset_index_out_of_range_is_a_clear_error(synthetic_root, tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    tool = Path(__file__).resolve().parents[2] / "data_tools" / "visualize_dataset.py"
-    spec = importlib.util.spec_from_file_location("visualize_dataset", tool)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def test_visualize_dataset_index_out_of_range_is_a_clear_error(synthetic_root, tmp_path, capsys, data_tool):
+    mod = data_tool("visualize_dataset")
     out = tmp_path / "panel.png"
     assert mod.main(["--infos", str(synthetic_root / "infos_val.json"), "--index", "99", "--out", str(out)]) == 2
     assert "--index 99 is out of range: the dataset has 2 samples" in capsys.readouterr().err

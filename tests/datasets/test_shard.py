@@ -2,7 +2,6 @@
 manifest checked against its shards."""
 
 import hashlib
-import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -16,15 +15,9 @@ REPO = Path(__file__).resolve().parents[2]
 OUSTER = REPO.parent / "shared" / "data" / "ouster_os1_64_ros1_mcap" / "test.mcap"
 
 
-def _tool():
-    spec = importlib.util.spec_from_file_location("shard", REPO / "data_tools" / "shard.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_info_file_into_shards_of_whole_scenes_that_load_with_the_data_root(synthetic_root, tmp_path, capsys):
-    tool = _tool()
+def test_info_file_into_shards_of_whole_scenes_that_load_with_the_data_root(synthetic_root, tmp_path, capsys,
+                                                                                 data_tool):
+    tool = data_tool("shard")
     out = tmp_path / "shards"
     # 2 frames per scene: with 1 frame per shard each scene is still one shard (scenes are never split).
     # Both splits in one info file (two scenes), kept outside the data root: --data-root says where it is.
@@ -63,14 +56,14 @@ def test_info_file_into_shards_of_whole_scenes_that_load_with_the_data_root(synt
     assert "shards[0]" in err and "SHA-256" in err and f"shards[1] ({second.name}): {second} does not exist" in err
 
 
-def test_mcap_folder_manifest_counts_the_lidar_frames(tmp_path, capsys):
+def test_mcap_folder_manifest_counts_the_lidar_frames(tmp_path, capsys, data_tool):
     if not OUSTER.is_file():
         pytest.skip(f"{OUSTER} (the shared Ouster recording) is not here")
     logs = tmp_path / "logs"
     (logs / "day1").mkdir(parents=True)
     shutil.copy(OUSTER, logs / "day1" / "a.mcap")
     shutil.copy(OUSTER, logs / "b.mcap")
-    tool = _tool()
+    tool = data_tool("shard")
     assert tool.main(["mcap", str(logs), "--out", str(logs / "manifest.json")]) == 0
     man = json.loads((logs / "manifest.json").read_text())
     assert [e["path"] for e in man["shards"]] == ["b.mcap", "day1/a.mcap"]

@@ -2,7 +2,6 @@
 (seed, epoch) shard by shard, resumable mid-epoch, with a bounded number of parsed shards per process."""
 
 import copy
-import importlib.util
 import json
 from pathlib import Path
 
@@ -15,14 +14,12 @@ from nsmae.datasets.infos import load_infos
 from nsmae.errors import DataError
 from nsmae.runner.data import ResumableDistributedSampler
 
-REPO = Path(__file__).resolve().parents[2]
-
 
 def _tokens(batch):
     return [s["sample_token"] for s in batch]
 
 
-def make_shards(synthetic_root: Path, out: Path, scenes: int, frames_per_shard: int) -> Path:
+def make_shards(tool, synthetic_root: Path, out: Path, scenes: int, frames_per_shard: int) -> Path:
     """An info file of ``scenes`` copies of the fixture's first scene (new tokens, the same sensor files), sharded
     with data_tools/shard.py; returns the manifest."""
     src = load_infos(synthetic_root / "infos_train.json")
@@ -35,17 +32,15 @@ def make_shards(synthetic_root: Path, out: Path, scenes: int, frames_per_shard: 
     out.mkdir(parents=True, exist_ok=True)
     info = out / "infos_all.json"
     info.write_text(json.dumps({"metainfo": src["metainfo"], "data_list": data}))
-    spec = importlib.util.spec_from_file_location("shard", REPO / "data_tools" / "shard.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
     tool.shard_infos(info, out / "shards", frames_per_shard, data_root=synthetic_root, progress=False)
     return out / "shards" / "manifest.json"
 
 
 @pytest.fixture(scope="module")
-def manifest(synthetic_root, tmp_path_factory):
+def manifest(synthetic_root, tmp_path_factory, data_tool):
     # 12 scenes of 2 frames, 2 frames a shard: 12 shards, 24 frames.
-    return make_shards(synthetic_root, tmp_path_factory.mktemp("sharded"), scenes=12, frames_per_shard=2)
+    return make_shards(data_tool("shard"), synthetic_root, tmp_path_factory.mktemp("sharded"), scenes=12,
+                       frames_per_shard=2)
 
 
 def _sampler(ds, rank, world, seed=3, epoch=0):

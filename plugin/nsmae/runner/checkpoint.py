@@ -256,17 +256,9 @@ _CKPT_RE = re.compile(r"^(epoch|iter)_(\d+)\.pth$")
 
 
 def find_latest_checkpoint(work_dir: str | os.PathLike) -> Path | None:
-    """``latest.pth`` in ``work_dir``, else the highest-numbered ``epoch_N.pth`` / ``iter_N.pth``."""
-    work_dir = Path(work_dir)
-    latest = work_dir / "latest.pth"
-    if latest.is_file():
-        return latest
-    found = []
-    for p in work_dir.glob("*.pth"):
-        m = _CKPT_RE.match(p.name)
-        if m:
-            found.append((p.stat().st_mtime, int(m.group(2)), p))
-    return max(found)[2] if found else None
+    """``latest.pth`` in ``work_dir``, else the newest ``epoch_N.pth`` / ``iter_N.pth`` (the first resume candidate)."""
+    candidates = list_resume_candidates(work_dir)
+    return candidates[0] if candidates else None
 
 
 def list_resume_candidates(work_dir: str | os.PathLike) -> list[Path]:

@@ -130,7 +130,6 @@ class Runner:
         self.logger: RunLogger | None = None
         self.hooks: list[Hook] = []
         self.lock: WorkDirLock | None = None
-        self._loss_history: collections.deque = collections.deque()
 
     # ------------------------------------------------------------------ setup
     def _prepare_work_dir(self) -> str | None:
