@@ -1,5 +1,5 @@
-"""data_tools/shard.py: info files into shards of whole scenes, a folder of MCAP logs into a manifest, and the
-manifest checked against its shards."""
+"""data_tools/shard.py: info files into shards of whole scenes, a folder of MCAP logs into a manifest (with the
+McapDataset options, in tests/datasets/test_sharded_mcap.py), and the manifest checked against its shards."""
 
 import hashlib
 import json
@@ -56,7 +56,7 @@ def test_info_file_into_shards_of_whole_scenes_that_load_with_the_data_root(synt
     assert "shards[0]" in err and "SHA-256" in err and f"shards[1] ({second.name}): {second} does not exist" in err
 
 
-def test_mcap_folder_manifest_counts_the_lidar_frames(tmp_path, capsys, data_tool):
+def test_mcap_folder_manifest_counts_the_samples_of_the_lidar_topic(tmp_path, capsys, data_tool):
     if not OUSTER.is_file():
         pytest.skip(f"{OUSTER} (the shared Ouster recording) is not here")
     logs = tmp_path / "logs"
@@ -72,8 +72,16 @@ def test_mcap_folder_manifest_counts_the_lidar_frames(tmp_path, capsys, data_too
     index = McapIndex(OUSTER, cache=None)
     counts = {t["topic"]: t["count"] for t in index.topic_summary()}
     e = man["shards"][0]
-    assert e["lidar_topic"] == "/os1_cloud_node/points" and e["frames"] == counts["/os1_cloud_node/points"]
-    assert man["frames"] == 2 * e["frames"]
+    # Without --config: a lidar-only McapDataset of the busiest cloud, which gives every message of it.
+    assert e["lidar_topic"] == "/os1_cloud_node/points" and e["lidar_messages"] == counts["/os1_cloud_node/points"]
+    assert e["frames"] == e["lidar_messages"] and e["skipped"] == 0 and man["frames"] == 2 * e["frames"]
+    assert man["mcap_options"] == {"lidar": "/os1_cloud_node/points"}
+    assert man["selection"] == {"lidar_topic": "/os1_cloud_node/points", "load_interval": 1}
+    assert [s["scene"] for s in man["shards"]] == ["b", "a"]
+    from nsmae.datasets import ShardedDataset
+
+    ds = ShardedDataset(logs / "manifest.json")
+    assert len(ds) == man["frames"] and ds.get_data_info(len(ds) - 1)["scene_token"] == "a"
     assert tool.main(["validate", str(logs / "manifest.json")]) == 0
     assert tool.main(["mcap", str(tmp_path / "nothing"), "--out", str(tmp_path / "m.json")]) == 2
     assert "is not a folder of MCAP files" in capsys.readouterr().err
