@@ -8,8 +8,11 @@ Contract: a dataset item is a ``dict``; the config's ``collate_fn`` (a name in
 
 from __future__ import annotations
 
+import ctypes
 import math
 import random
+import signal
+import sys
 from collections.abc import Iterator, Mapping
 
 import numpy as np
@@ -78,7 +81,25 @@ class ShardSampler(Sampler[int]):
         return len(range(self.rank, self.n, self.world))
 
 
+def _die_with_parent() -> None:
+    """Ask Linux to SIGKILL this worker when its parent dies.
+
+    A DataLoader worker notices a dead parent only between batches, and then joins its queue's feeder thread; when
+    the parent was killed (SIGKILL, an OOM kill) with that queue's pipe full, the join never returns and the worker
+    is left holding its memory forever (seen: ``kill -9`` of a training run with two workers). ``prctl
+    (PR_SET_PDEATHSIG)`` makes the kernel end it with the parent. Elsewhere than Linux, nothing is done.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # no prctl in this libc: PyTorch's own watchdog is all there is
+        pass
+
+
 def _worker_init(worker_id: int, base_seed: int) -> None:
+    _die_with_parent()
     seed = (base_seed + worker_id) % 2**32
     random.seed(seed)
     np.random.seed(seed)
