@@ -18,16 +18,19 @@ The reference methods are written here:
   geometry; the feature gather stays in).
 - ``scatter_add_`` with the index expanded (a stride-0 view) over channels.
 
-Run: ``.venv/bin/python benchmarks/bench_bev_pool.py`` (about a minute on 2 CPU cores).
+Run: ``.venv/bin/python benchmarks/bench_bev_pool.py [--device cuda] [--json FILE]`` (about a minute on 2 CPU
+cores). On CUDA every timing is synchronised, and the peak allocated CUDA memory of each method is reported.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import time
 
 import torch
+from _common import add_device_json_args, cuda_peak_gb, device_name, reset_peak, sync, write_json
 
 from nsmae.ops.bev_pool import bev_pool
 
@@ -71,10 +74,12 @@ def scatter_pool(x, index, num_cells):
 
 def _run(fn, backward: bool, feats, grad_out) -> float:
     x = feats.detach().requires_grad_(backward)
+    sync(feats.device)
     t0 = time.perf_counter()
     out = fn(x)
     if backward:
         out.backward(grad_out)
+    sync(feats.device)
     return time.perf_counter() - t0
 
 
@@ -82,6 +87,10 @@ def _best_times(methods, feats, grad_out) -> dict[str, tuple[float, float]]:
     """Best forward and forward+backward time of each method; the repetitions are interleaved across
     methods so that load from other processes on a shared machine hits them alike."""
     best = {name: [float("inf"), float("inf")] for name in methods}
+    if feats.device.type == "cuda":  # one untimed call of each first: CUDA's lazy kernel loading, the allocator
+        for fn in methods.values():
+            for backward in (False, True):
+                _run(fn, backward, feats, grad_out)
     for rep in range(REPS):
         for name, fn in methods.items():
             if rep >= SLOW_REPS and name.startswith("cumsum"):
@@ -92,14 +101,19 @@ def _best_times(methods, feats, grad_out) -> dict[str, tuple[float, float]]:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_device_json_args(parser)
+    args = parser.parse_args()
+    dev = torch.device(args.device)
     torch.manual_seed(0)
     num_cells = GRID[0] * GRID[1]
-    feats = torch.rand(P, C)
-    index = torch.randint(0, num_cells, (P,))
+    feats = torch.rand(P, C).to(dev)
+    index = torch.randint(0, num_cells, (P,)).to(dev)
     order = index.argsort()
-    grad_out = torch.randn(num_cells, C)
+    grad_out = torch.randn(num_cells, C).to(dev)
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.2f}")
+          f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.2f}"
+          + (f", device {dev} {device_name(dev)}" if dev.type == "cuda" else ""))
     print(f"bev pooling: {P:,} points x {C} channels (float32) -> {GRID[0]} x {GRID[1]} cells, best of {REPS} "
           f"({SLOW_REPS} for the "
           f"cumsum trick), interleaved\n")
@@ -112,11 +126,18 @@ def main() -> None:
     }
     # accuracy: positive features (relative error per cell) and signed features (error over the cell's
     # L1 mass, since a signed cell sum may cancel to ~0)
-    signed = torch.randn(P, C)
+    signed = torch.randn(P, C).to(dev)
     ref_pos = bev_pool(feats.double(), index, num_cells)
     ref_signed = bev_pool(signed.double(), index, num_cells)
     mass = bev_pool(signed.double().abs(), index, num_cells)
     times = _best_times(methods, feats, grad_out)
+    peaks = {}
+    if dev.type == "cuda":  # each method's own forward + backward, the inputs already allocated
+        for name, fn in methods.items():
+            sync(dev)
+            reset_peak(dev)
+            _run(fn, True, feats, grad_out)
+            peaks[name] = cuda_peak_gb(dev)
     rows = {}
     for name, fn in methods.items():
         fwd, fb = times[name]
@@ -129,9 +150,12 @@ def main() -> None:
           f"{'signed':>9s}")
     for name, (fwd, fb, e_pos, e_signed) in rows.items():
         print(f"{name:30s} {fwd * 1e3:7.1f}ms {fb * 1e3:7.1f}ms {fb / ours_fb:14.2f}x {e_pos:19.2e} {e_signed:9.2e}")
+    if peaks:
+        print("peak allocated CUDA memory of one forward + backward: "
+              + ", ".join(f"{name} {gb:.2f} GB" for name, gb in peaks.items()))
 
     # memory-bandwidth floor
-    src = torch.rand(P, C)
+    src = torch.rand(P, C).to(dev)
     dst = torch.empty_like(src)
     copy_t = min(_timed_copy(dst, src) for _ in range(5))
     bandwidth = 2 * src.numel() * 4 / copy_t  # bytes read + written per second
@@ -143,11 +167,22 @@ def main() -> None:
     fb_bytes = fwd_bytes + bwd_bytes
     print(f"bev_pool forward+backward moves {fb_bytes / 1e6:.0f} MB: floor {fb_bytes / bandwidth * 1e3:.1f} ms, "
           f"{fb_bytes / bandwidth / ours_fb:.0%} of the floor reached")
+    write_json(args.json, "bench_bev_pool", dev, args, {
+        "points": P, "channels": C, "grid": list(GRID),
+        "methods": {name: {"forward_s": fwd, "forward_backward_s": fb, "fp32_rel_err_positive": e_pos,
+                           "fp32_err_over_l1_signed": e_signed, "cuda_peak_gb": peaks.get(name)}
+                    for name, (fwd, fb, e_pos, e_signed) in rows.items()},
+        "copy_bandwidth_gb_s": bandwidth / 1e9,
+        "forward_floor_fraction": fwd_bytes / bandwidth / ours_f,
+        "forward_backward_floor_fraction": fb_bytes / bandwidth / ours_fb,
+    })
 
 
 def _timed_copy(dst, src) -> float:
+    sync(src.device)
     t0 = time.perf_counter()
     dst.copy_(src)
+    sync(src.device)
     return time.perf_counter() - t0
 
 

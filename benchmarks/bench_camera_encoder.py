@@ -1,4 +1,4 @@
-"""The paper-size camera branch on CPU: Swin-T at 256x704 x 6 cameras -> GeneralizedLSSFPN -> LSS
+"""The paper-size camera branch on CPU (or CUDA): Swin-T at 256x704 x 6 cameras -> GeneralizedLSSFPN -> LSS
 (dbound [1, 60, 0.5]: 118 bins, 0.3 m cells over [-54, 54]^2 downsampled to 180 x 180, 80 channels).
 
 Cases, each in a fresh subprocess so that its peak resident memory is its own:
@@ -14,7 +14,11 @@ Each reports the forward time per part, the backward time (of a loss touching bo
 allocations) with the resident size before the timed steps. A warm-up step, then the best of
 ``TIMED_STEPS`` timed steps (a step takes tens of seconds on 2 cores).
 
-Run: ``.venv/bin/python benchmarks/bench_camera_encoder.py [--case synthetic|nuscenes]``.
+With ``--device cuda`` the inputs and the modules are on the GPU, every part's timing is synchronised, and the
+peak allocated CUDA memory (``torch.cuda.max_memory_allocated``) is reported beside the resident set size.
+
+Run: ``.venv/bin/python benchmarks/bench_camera_encoder.py [--case synthetic|nuscenes] [--device cuda]
+[--json FILE]``.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import add_device_json_args, cuda_allocated_gb, cuda_peak_gb, device_name, reset_peak, sync, write_json
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
 IMAGE, FEATURE = (256, 704), (32, 88)
@@ -94,35 +99,51 @@ def _nuscenes_inputs():
     )
 
 
-def run_case(case: str) -> dict:
+def _to(obj, device):
+    """The inputs' tensors (and the tensors in lists) on ``device``; None stays None."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: _to(v, device) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to(v, device) for v in obj]
+    return obj
+
+
+def run_case(case: str, device: str = "cpu") -> dict:
     from nsmae.models.encoders import SwinTransformer
     from nsmae.models.necks import GeneralizedLSSFPN
     from nsmae.models.view_transforms import LSSTransform
 
-    inputs = _nuscenes_inputs() if case == "nuscenes" else _synthetic_inputs()
+    dev = torch.device(device)
+    inputs = _to(_nuscenes_inputs() if case == "nuscenes" else _synthetic_inputs(), dev)
     backbone = SwinTransformer()  # Swin-T, out_indices (1, 2, 3)
     neck = GeneralizedLSSFPN([192, 384, 768], 256, num_outs=3)
     vt = LSSTransform(256, 80, IMAGE, FEATURE, **GRID, downsample=2, depth_input=inputs["points"] is not None)
-    modules = torch.nn.ModuleList([backbone, neck, vt]).train()
+    modules = torch.nn.ModuleList([backbone, neck, vt]).train().to(dev)
     params = sum(p.numel() for p in modules.parameters())
+
+    def clock() -> float:
+        sync(dev)
+        return time.perf_counter()
 
     def step(timed: bool) -> dict:
         modules.zero_grad(set_to_none=True)
         t = {}
-        t0 = time.perf_counter()
+        t0 = clock()
         feats = backbone(inputs["images"].flatten(0, 1))  # (B*N, 3, H, W) -> 3 maps
-        t["encoder"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t["encoder"] = clock() - t0
+        t0 = clock()
         feats = neck(feats)
-        t["neck"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t["neck"] = clock() - t0
+        t0 = clock()
         out = vt(feats, inputs["cam_intrinsic"], inputs["cam2lidar"], inputs["img_aug_matrix"], None,
                  points=inputs["points"])
-        t["lss"] = time.perf_counter() - t0
+        t["lss"] = clock() - t0
         loss = out["e_bev"].square().mean() + out["e_per"].mean()
-        t0 = time.perf_counter()
+        t0 = clock()
         loss.backward()
-        t["backward"] = time.perf_counter() - t0
+        t["backward"] = clock() - t0
         t["shapes"] = {k: list(v.shape) for k, v in out.items()}
         if "sparse_depth" in out:
             t["depth_pixels_per_camera"] = (out["sparse_depth"][0, :, 0] > 0).flatten(1).sum(1).tolist()
@@ -133,41 +154,60 @@ def run_case(case: str) -> dict:
 
     step(False)  # warm-up (allocator, attention-mask caches)
     rss_before = _rss_gb()
+    cuda_before = cuda_allocated_gb(dev)
+    reset_peak(dev)
     runs = [step(True) for _ in range(TIMED_STEPS)]
     t = min(runs, key=lambda r: r["encoder"] + r["neck"] + r["lss"] + r["backward"])
     t.update(case=case, params=params, rss_before_gb=rss_before, peak_rss_gb=_peak_rss_gb(),
-             geometry_cache=(vt.geometry_cache_hits, vt.geometry_cache_misses))
+             geometry_cache=(vt.geometry_cache_hits, vt.geometry_cache_misses), device=str(dev))
+    if dev.type == "cuda":
+        t.update(cuda_before_gb=cuda_before, cuda_peak_gb=cuda_peak_gb(dev))
     return t
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", choices=["synthetic", "nuscenes"], help="run one case in this process")
+    add_device_json_args(parser)
     args = parser.parse_args()
+    dev = torch.device(args.device)
     if args.case:
-        print(json.dumps(run_case(args.case)))
+        r = run_case(args.case, args.device)
+        write_json(args.json, "bench_camera_encoder", dev, args, [r])
+        print(json.dumps(r))
         return
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.2f}")
+          f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.2f}"
+          + (f", device {dev} {device_name(dev)}" if dev.type == "cuda" else ""))
     print("camera branch: Swin-T 256x704 x 6 cameras -> GeneralizedLSSFPN [192, 384, 768] -> 256 -> LSS "
           "(C 80, 118 depth bins, 360x360 -> 180x180 BEV), batch 1, train mode, float32\n")
     cases = ["synthetic"] + (["nuscenes"] if DATA.is_dir() else [])
     if not DATA.is_dir():
         print(f"(skipping the nuScenes case: {DATA} not found)")
+    results = []
     for case in cases:
-        proc = subprocess.run([sys.executable, __file__, "--case", case], capture_output=True, text=True, check=True)
+        proc = subprocess.run([sys.executable, __file__, "--case", case, "--device", args.device],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.stderr.write(proc.stderr[-4000:])
+            raise SystemExit(f"bench_camera_encoder: the {case} case failed (exit {proc.returncode})")
         r = json.loads(proc.stdout.strip().splitlines()[-1])
+        results.append(r)
         fwd = r["encoder"] + r["neck"] + r["lss"]
         print(f"[{case}] {'DepthLSS' if case == 'nuscenes' else 'LSS'}, {r['params'] / 1e6:.1f} M parameters")
         print(f"  forward {fwd:.2f} s (encoder {r['encoder']:.2f} s, neck {r['neck']:.2f} s, "
               f"LSS lift + splat {r['lss']:.2f} s), backward {r['backward']:.2f} s, "
               f"forward + backward {fwd + r['backward']:.2f} s")
         print(f"  resident memory: {r['rss_before_gb']:.2f} GB before the step, peak {r['peak_rss_gb']:.2f} GB")
+        if "cuda_peak_gb" in r:
+            print(f"  CUDA memory: {r['cuda_before_gb']:.2f} GB allocated before the step, peak "
+                  f"{r['cuda_peak_gb']:.2f} GB (max_memory_allocated)")
         print(f"  outputs: {r['shapes']}")
         print(f"  frustum points inside the grid: {r['frustum_points_in_grid']:.1%}, 360x360 cells they reach: "
               f"{r['grid_cells_reached']:.1%}; geometry cache (hits, misses): {tuple(r['geometry_cache'])}")
         if "depth_pixels_per_camera" in r:
             print(f"  lidar depth pixels per camera: {r['depth_pixels_per_camera']}")
+        write_json(args.json, "bench_camera_encoder", dev, args, results)  # after every case
 
 
 if __name__ == "__main__":

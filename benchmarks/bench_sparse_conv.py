@@ -23,13 +23,15 @@ default) is kept.
    active sites must agree: the max difference is printed).
 
 Timings are the minimum and the median over ``--repeats`` runs after one
-warm-up, on the CPU, with the machine and the load average printed; ratios use
-the minima. On a shared machine the median can be far above the minimum: a
+warm-up, on the CPU (or on ``--device cuda``, synchronised around every run,
+with the peak allocated CUDA memory of each part), with the machine and the load
+average printed; ratios use the minima. On a shared machine the median can be far above the minimum: a
 multi-threaded run waits for its second thread at every op (hundreds per
 layer here) whenever another process holds a core; ``--threads 1`` avoids that.
 Usage::
 
-    python benchmarks/bench_sparse_conv.py [--voxels 40000] [--repeats 3] [--dense-factor 8]
+    python benchmarks/bench_sparse_conv.py [--voxels 40000] [--repeats 3] [--dense-factor 8] [--device cuda]
+        [--json FILE]
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _common import add_device_json_args, cuda_peak_gb, device_name, reset_peak, sync, write_json
 from torch import nn
 
 from nsmae.models.lidar import SparseEncoder
@@ -154,13 +157,15 @@ class DenseEncoder(nn.Module):
 
 
 # ------------------------------------------------------------------------------- timing
-def timed(fn, repeats):
-    """(min, median) seconds over ``repeats`` runs after one warm-up."""
+def timed(fn, repeats, device="cpu"):
+    """(min, median) seconds over ``repeats`` runs after one warm-up (synchronised on CUDA)."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
+        sync(device)
         t0 = time.perf_counter()
         fn()
+        sync(device)
         times.append(time.perf_counter() - t0)
     return min(times), statistics.median(times)
 
@@ -173,7 +178,7 @@ def fwd_bwd(model, *inputs):
 
 
 def densify(features, sites, shape):
-    grid = torch.zeros(1, *shape, features.shape[1])
+    grid = torch.zeros(1, *shape, features.shape[1], device=features.device, dtype=features.dtype)
     grid[sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3]] = features
     return grid.permute(0, 4, 1, 2, 3).contiguous()  # (1, C, Z, Y, X)
 
@@ -184,33 +189,43 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dense-factor", type=int, default=8, help="coarsening in x and y of the dense grid")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    add_device_json_args(ap)
     args = ap.parse_args()
+    dev = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"machine: {platform.platform()} | processor: {platform.processor() or platform.machine()} | "
           f"torch {torch.__version__} | threads {torch.get_num_threads()} | load average "
-          f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+          f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}"
+          + (f" | device {dev} {device_name(dev)}" if dev.type == "cuda" else ""))
 
     points = synthetic_sweep()
     sites = voxel_sites(points, VOXEL, GRID_XYZ, args.voxels)
     feats = torch.randn(len(sites), 5)
+    report = {"points": len(points), "voxels": len(sites), "sparse_shape": list(SPARSE_SHAPE)}
     f = args.dense_factor
     coarse_voxel = (VOXEL[0] * f, VOXEL[1] * f, VOXEL[2])
     coarse_xyz = (GRID_XYZ[0] // f, GRID_XYZ[1] // f, GRID_XYZ[2])
     coarse_shape = (SPARSE_SHAPE[0], coarse_xyz[1], coarse_xyz[0])
     coarse_sites = voxel_sites(points, coarse_voxel, coarse_xyz)
+    report.update(coarse_shape=list(coarse_shape), coarse_voxels=len(coarse_sites))
     print(f"sweep: {len(points)} points -> {len(sites)} voxels in {SPARSE_SHAPE} (Z, Y, X); "
           f"coarse grid {coarse_shape}: {len(coarse_sites)} voxels")
 
     # 1. the encoder
-    ours = SparseEncoder(5, GEOMETRY, **ENCODER)
-    t_ours = timed(fwd_bwd(ours, feats, sites, 1), args.repeats)
+    ours = SparseEncoder(5, GEOMETRY, **ENCODER).to(dev)
+    feats, sites = feats.to(dev), sites.to(dev)
+    reset_peak(dev)
+    t_ours = timed(fwd_bwd(ours, feats, sites, 1), args.repeats, dev)
+    peak_ours = cuda_peak_gb(dev)
     with torch.no_grad():
         bev = ours(feats, sites, 1)
-    dense = DenseEncoder(5, **ENCODER)
-    grid = densify(torch.randn(len(coarse_sites), 5), coarse_sites, coarse_shape)
-    t_dense = timed(fwd_bwd(dense, grid), max(1, args.repeats - 1))
+    dense = DenseEncoder(5, **ENCODER).to(dev)
+    grid = densify(torch.randn(len(coarse_sites), 5).to(dev), coarse_sites.to(dev), coarse_shape)
+    reset_peak(dev)
+    t_dense = timed(fwd_bwd(dense, grid), max(1, args.repeats - 1), dev)
+    peak_dense = cuda_peak_gb(dev)
     with torch.no_grad():
         dense_bev = dense(grid)
     print("\n[encoder] forward + backward, BEVFusion basic-block layout, channels 16-32-64-128 (min / median)")
@@ -219,6 +234,14 @@ def main():
     print(f"  dense Conv3d, grid {coarse_shape} ({f * f}x fewer cells) -> {tuple(dense_bev.shape)}: "
           f"{t_dense[0]:7.3f} / {t_dense[1]:7.3f} s")
     print(f"  ratio dense / ours: {t_dense[0] / t_ours[0]:.2f}x (the dense run has {f * f}x fewer cells)")
+    if dev.type == "cuda":
+        print(f"  peak allocated CUDA memory: ours {peak_ours:.2f} GB, dense {peak_dense:.2f} GB")
+    report["encoder"] = {
+        "ours": {"min_s": t_ours[0], "median_s": t_ours[1], "output": list(bev.shape), "cuda_peak_gb": peak_ours},
+        "dense": {"min_s": t_dense[0], "median_s": t_dense[1], "output": list(dense_bev.shape),
+                  "cuda_peak_gb": peak_dense},
+        "ratio_dense_over_ours": t_dense[0] / t_ours[0],
+    }
 
     # 2. the real nuScenes sweep
     sample = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
@@ -226,20 +249,27 @@ def main():
     if found:
         pts = torch.from_numpy(np.fromfile(found[0], dtype=np.float32).reshape(-1, 5))
         real_sites = voxel_sites(pts[:, :3], VOXEL, GRID_XYZ)
-        t_real = timed(fwd_bwd(ours, torch.randn(len(real_sites), 5), real_sites, 1), args.repeats)
+        real_feats = torch.randn(len(real_sites), 5).to(dev)
+        reset_peak(dev)
+        t_real = timed(fwd_bwd(ours, real_feats, real_sites.to(dev), 1), args.repeats, dev)
         print(f"\n[real] nuScenes LIDAR_TOP sweep, {len(pts)} points -> {len(real_sites)} voxels: "
               f"forward + backward {t_real[0]:.3f} / {t_real[1]:.3f} s (min / median)")
+        report["real"] = {"points": len(pts), "voxels": len(real_sites), "min_s": t_real[0], "median_s": t_real[1],
+                          "cuda_peak_gb": cuda_peak_gb(dev)}
 
     # 3. single layers on the coarse grid, same input for both
     print(f"\n[layers] forward + backward (min) on grid {coarse_shape}, {len(coarse_sites)} active sites, same input")
     c = 32
-    x_feats = torch.randn(len(coarse_sites), c, requires_grad=True)
+    x_feats = torch.randn(len(coarse_sites), c).to(dev).requires_grad_(True)
+    coarse_sites = coarse_sites.to(dev)
     x_grid = densify(x_feats.detach(), coarse_sites, coarse_shape).requires_grad_(True)
+    report["layers"] = {}
     for name, layer, kw in [
         ("SubMConv3d 32->32 k3", SubMConv3d(c, c, 3, bias=False), dict(padding=1)),
         ("SparseConv3d 32->64 k3 s2 p1", SparseConv3d(c, 64, 3, stride=2, padding=1, bias=False),
          dict(stride=2, padding=1)),
     ]:
+        layer = layer.to(dev)
         w = layer.weight.detach().permute(0, 4, 1, 2, 3).contiguous().requires_grad_(True)
 
         def run_sparse(layer=layer):
@@ -250,8 +280,8 @@ def main():
         def run_dense(w=w, kw=kw):
             F.conv3d(x_grid, w, **kw).square().sum().backward()
 
-        t_s = timed(run_sparse, args.repeats)[0]
-        t_d = timed(run_dense, args.repeats)[0]
+        t_s = timed(run_sparse, args.repeats, dev)[0]
+        t_d = timed(run_dense, args.repeats, dev)[0]
         with torch.no_grad():
             out = layer(SparseTensor(x_feats, coarse_sites, coarse_shape, 1))
             ref = F.conv3d(x_grid, w, **kw).permute(0, 2, 3, 4, 1)  # (1, Z', Y', X', C)
@@ -259,6 +289,9 @@ def main():
             err = (out.features - ref[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]).abs().max().item()
         print(f"  {name:30s} ours {t_s * 1e3:8.1f} ms  dense {t_d * 1e3:8.1f} ms  ratio dense / ours "
               f"{t_d / t_s:6.2f}x  (max |diff| at active sites {err:.1e})")
+        report["layers"][name] = {"ours_min_s": t_s, "dense_min_s": t_d, "ratio_dense_over_ours": t_d / t_s,
+                                  "max_abs_diff": err}
+    write_json(args.json, "bench_sparse_conv", dev, args, report)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,8 @@ perfect fused kernel must read and write (inputs, outputs, incoming and outgoing
 gradients, float32), divided by the bandwidth of ``torch.Tensor.copy_`` measured
 here, against the measured time. Usage::
 
-    python benchmarks/bench_volume_rendering.py [--rays 16384] [--samples 64] [--channels 3]
+    python benchmarks/bench_volume_rendering.py [--rays 16384] [--samples 64] [--channels 3] [--device cuda]
+        [--json FILE]
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import platform
 import time
 
 import torch
+from _common import write_json
 
 from nsmae.ops.volume_rendering import render_rays
 
@@ -117,6 +119,7 @@ def main():
     parser.add_argument("--channels", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--json", metavar="FILE", help="also write the results to this JSON file")
     args = parser.parse_args()
     device = torch.device(args.device)
     gen = torch.Generator().manual_seed(0)
@@ -156,6 +159,12 @@ def main():
         best = min(ts)
         print(f"{name:8s} {best * 1e3:8.2f} ms   {best / naive_t:5.2f}x naive   "
               f"{floor_s / best:6.1%} of the bandwidth floor")
+    write_json(args.json, "bench_volume_rendering", device, args, {
+        "rays": r, "samples": s, "channels": c, "max_abs_err_vs_float64": err,
+        "copy_bandwidth_gb_s": bandwidth / 1e9, "floor_s": floor_s,
+        "methods": {name: {"best_s": min(ts), "medians_s": ts, "vs_naive": min(ts) / naive_t,
+                           "floor_fraction": floor_s / min(ts)} for name, ts in results.items()},
+    })
 
 
 if __name__ == "__main__":

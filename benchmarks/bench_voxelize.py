@@ -5,7 +5,7 @@ Workload: one 120k-point sweep (x, y, z, intensity, time lag) spread like a
 [-54, 54] x [-54, 54] x [-5, 3] m at 0.075 x 0.075 x 0.2 m (1440 x 1440 x 40),
 K = 10 points per voxel, up to 120k voxels. Both produce the same voxels (checked),
 in first-point order; the two are timed alternately (median of the repeats).
-Run: ``python benchmarks/bench_voxelize.py [--device cuda] [--threads 1]``. On a
+Run: ``python benchmarks/bench_voxelize.py [--device cuda] [--threads 1] [--json FILE]``. On a
 CPU shared with other jobs, torch's intra-op threads can wait on each other
 for far longer than the work takes; ``--threads 1`` measures the kernels alone.
 """
@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 import torch
+from _common import write_json
 
 from nsmae.ops.voxelize import voxelize
 
@@ -80,6 +81,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--json", metavar="FILE", help="also write the results to this JSON file")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -104,6 +106,10 @@ def main() -> None:
     print(f"nsmae.ops.voxelize : {t_ours * 1e3:8.2f} ms (median of {args.repeats})")
     print(f"numpy np.unique    : {t_ref * 1e3:8.2f} ms")
     print(f"speed-up           : {t_ref / t_ours:8.2f} x")
+    write_json(args.json, "bench_voxelize", tp.device, args, {
+        "points": len(pts), "voxels": len(v), "k": K, "max_voxels": MAX_VOXELS, "nsmae_voxelize_s": t_ours,
+        "numpy_unique_s": t_ref, "speedup": t_ref / t_ours, "same_voxels_as_numpy": True,
+    })
 
 
 if __name__ == "__main__":
