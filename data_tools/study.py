@@ -47,6 +47,7 @@ sys.path.insert(0, str(REPO / "plugin"))
 from nsmae.config import Config  # noqa: E402
 from nsmae.errors import ConfigError, DataError, NsmaeError  # noqa: E402
 from nsmae.fileio import atomic_write_json, atomic_write_text  # noqa: E402
+from nsmae.runner.cli import auto_threads  # noqa: E402
 from nsmae.visualization import converged, read_log_json  # noqa: E402
 
 _REQUIRED = ("pretrain_config", "finetune_config", "data_root", "work_dir")
@@ -153,8 +154,9 @@ class Study:
                         _cpu_s=(rec.get("seconds") or 0) * rec.get("threads", _threads()))
         if self.report_only:
             return {}
+        threads = auto_threads()  # chosen here, so the CPU time recorded below is the run's
         args = [self.python, str(REPO / "train.py"), config, "--work-dir", str(work), "--seed", str(seed),
-                "--allow-new-keys"]
+                "--allow-new-keys", "--threads", str(threads)]
         if (work / "latest.pth").is_file():
             args.append("--resume")
         if load_from:
@@ -168,7 +170,7 @@ class Study:
         if self.dry_run:
             return {}
         metrics = _last_val_metrics(work)
-        seconds, threads = round(time.time() - t0, 1), _threads()
+        seconds = round(time.time() - t0, 1)
         atomic_write_json(done, {"name": name, "config": config, "seed": seed, "load_from": load_from,
                                  "options": options, "metrics": metrics, "seconds": seconds, "threads": threads})
         return dict(metrics, train_loss=_final_train_loss(work), _curve=_val_curve(work), _cpu_s=seconds * threads)

@@ -10,8 +10,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 import traceback
 from pathlib import Path
+
+import torch
 
 from nsmae.config import Config, parse_cfg_options
 from nsmae.errors import NsmaeError
@@ -19,7 +22,70 @@ from nsmae.runner.dist import destroy_dist
 from nsmae.runner.runner import Runner
 
 
+def _running_tasks() -> int:
+    """Runnable tasks on the machine now (``/proc/loadavg``'s 4th field, the median of 5 reads 20 ms apart), this
+    process included; -1 where it cannot be read."""
+    counts = []
+    for i in range(5):
+        try:
+            counts.append(int(Path("/proc/loadavg").read_text().split()[3].split("/")[0]))
+        except (OSError, ValueError, IndexError):
+            return -1
+        if i < 4:
+            time.sleep(0.02)
+    return sorted(counts)[2]
+
+
+def auto_threads() -> int:
+    """The CPU threads a training or test process should use when ``--threads`` is not given.
+
+    ``OMP_NUM_THREADS`` when it is set (the user's choice; torchrun sets it to 1 for several processes a node).
+    Otherwise the cores of this process's affinity mask not taken by other running tasks, shared among the
+    node's ranks (``LOCAL_WORLD_SIZE``), at least 1. Why: an OpenMP thread that waits for a core at every
+    barrier slows its whole parallel region to its pace, so on a small machine a 2-thread step beside one other
+    busy process is several times slower than a 1-thread step (``benchmarks/bench_threads.py`` measures it).
+    """
+    env = os.environ.get("OMP_NUM_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    ranks = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1))
+    return threads_for(cores, _running_tasks(), ranks)
+
+
+def threads_for(cores: int, running: int, ranks: int = 1) -> int:
+    """Threads per process for ``ranks`` processes on ``cores`` cores with ``running`` runnable tasks counted
+    (these processes among them; -1: unknown, taken as none besides them)."""
+    others = max(0, running - ranks) if running > 0 else 0
+    return max(1, (cores - others) // ranks)
+
+
+def _threads(value: str) -> int | str:
+    if value == "auto":
+        return value
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--threads takes 'auto' or an integer >= 1, got {value!r}")
+    return n
+
+
+def _set_threads(threads: int | str) -> None:
+    torch.set_num_threads(auto_threads() if threads == "auto" else int(threads))
+
+
 def _common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=_threads, default="auto", metavar="N|auto",
+                   help="CPU threads per process (torch.set_num_threads). 'auto' (default): OMP_NUM_THREADS when "
+                        "set, else the cores not busy with other processes, shared among the node's ranks")
     p.add_argument("--cfg-options", nargs="+", default=[], metavar="KEY=VALUE",
                    help="override config entries: model.backbone.depth=50 train_cfg.max_epochs=2 "
                         "model.heads[0].weight=2.0 (values are Python literals; unknown keys and type "
@@ -69,6 +135,7 @@ def _train(argv) -> None:
                    help="deterministic algorithms (sets randomness.deterministic)")
     _common_args(p)
     args = p.parse_args(argv)
+    _set_threads(args.threads)
 
     cfg = _load_cfg(args)
     if args.work_dir:
@@ -102,6 +169,7 @@ def _test(argv) -> None:
                                       "MarkerArray; for an info dataset beside its sensor topics and ground truth)")
     _common_args(p)
     args = p.parse_args(argv)
+    _set_threads(args.threads)
 
     cfg = _load_cfg(args)
     Runner(cfg, launcher=args.launcher).test(args.checkpoint, out=args.out, show_dir=args.show_dir,

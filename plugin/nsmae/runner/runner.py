@@ -479,7 +479,8 @@ class Runner:
                 self.cfg.dump(dump)
             self._train_setup()
             self.logger.info(
-                f"training {type(self.model).__name__} on {self.device} x{self.world_size}: "
+                f"training {type(self.model).__name__} on {self.device} x{self.world_size} "
+                f"({torch.get_num_threads()} CPU thread{'s' * (torch.get_num_threads() > 1)} per process): "
                 f"{sum(p.numel() for p in self.model.parameters()):,} parameters, {self.bpe} batches per epoch, "
                 f"work dir {self.work_dir}"
             )
