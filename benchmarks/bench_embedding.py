@@ -43,6 +43,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -101,7 +102,11 @@ def cross_check(batch: dict) -> str:
     ref = _nuscenes_inputs()
     k = batch["cam_intrinsic"][..., :3, :3]
     dk = (k - ref["cam_intrinsic"]).abs().max().item()
-    dc = (batch["cam2lidar"] - ref["cam2lidar"]).abs().max().item()
+    # That loader keeps mmdetection3d's lidar frame (x right, y forward); ours is x forward (the converter's
+    # lidar.sensor2lidar, which LoadPoints applies to the points): compare in our frame.
+    s2l = torch.tensor(_demo_infos()["data_list"][0]["lidar"].get("sensor2lidar", np.eye(4).tolist()),
+                       dtype=torch.float32)
+    dc = (batch["cam2lidar"] - s2l @ ref["cam2lidar"]).abs().max().item()
     da = (batch["img_aug_matrix"] - ref["img_aug_matrix"]).abs().max().item()
     di = (batch["img"] - ref["images"]).abs().mean().item()  # ImageAug3D resizes with INTER_AREA, that with LINEAR
     return (f"pipeline vs bench_camera_encoder's loader: max |diff| intrinsics {dk:.1e}, cam2lidar {dc:.1e}, "
