@@ -75,6 +75,7 @@ CASES = {
         ("knob", "activation checkpointing (Swin-T blocks)", PAPER_PRETRAIN, CP),
         ("knob", "704 of 2816 rays per camera", PAPER_PRETRAIN, RAYS),
         ("knob", "bf16 + checkpointing + 704 rays", PAPER_PRETRAIN, {**BF16, **CP, **RAYS}),
+        ("knob", "checkpointing + 704 rays", PAPER_PRETRAIN, {**CP, **RAYS}),
         ("knob", "batch 1, accumulate 2 (effective batch 2)", PAPER_PRETRAIN,
          {"optim_wrapper.accumulative_counts": 2}),
         ("knob", "batch 2", PAPER_PRETRAIN, {"train_dataloader.batch_size": 2}),
@@ -234,6 +235,12 @@ def main(argv=None) -> int:
         iters = args.iters or (20 if size == "tiny" else 2)
         warmup = args.warmup if args.warmup is not None else (3 if size == "tiny" else 1)
         cases = list(CASES[size]) + ([FP16_KNOB] if size == "knobs" and args.device == "cuda" else [])
+        if size == "knobs" and args.device == "cpu" and not _cpu_has_bf16():
+            # Emulated bf16 (no AVX512-BF16 / AMX): the tiny pre-training step was 20x slower than float32 on this
+            # project's AVX2 VM, a paper-size step did not finish one iteration in 20 minutes.
+            print(f"knobs: the bf16 rows are skipped: this CPU ({torch.backends.cpu.get_cpu_capability()}) has no "
+                  f"bfloat16 instructions, so autocast emulates them", flush=True)
+            cases = [c for c in cases if "amp" not in c[3]]
         for kind, name, config, overrides in cases:
             expected += 1
             if size != "knobs":
@@ -290,6 +297,12 @@ def main(argv=None) -> int:
         _write_json(Path(args.json), rows)
     tmp.cleanup()
     return 0 if len(rows) == expected else 1
+
+
+def _cpu_has_bf16() -> bool:
+    from nsmae.runner.runner import _cpu_has_bf16 as has
+
+    return has()
 
 
 def _write_json(path: Path, rows: list) -> None:

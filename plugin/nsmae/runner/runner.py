@@ -66,6 +66,15 @@ class _Dispatch(nn.Module):
         return self.module.loss(batch) if mode == "loss" else self.module.predict(batch)
 
 
+def _cpu_has_bf16() -> bool:
+    """Whether this CPU has bfloat16 arithmetic (AVX512-BF16 or AMX); False where torch cannot tell."""
+    cpu = getattr(torch, "cpu", None)
+    try:
+        return bool(cpu._is_avx512_bf16_supported() or cpu._is_amx_tile_supported())
+    except AttributeError:
+        return False
+
+
 def to_device(obj: Any, device: torch.device) -> Any:
     """Move every tensor inside nested dicts / lists / tuples to ``device``."""
     if isinstance(obj, torch.Tensor):
@@ -202,6 +211,12 @@ class Runner:
         if self.amp_enabled and self.device.type == "cpu" and dtype_name == "float16":
             raise ConfigError("amp.dtype='float16' needs CUDA; use 'bfloat16' on the CPU")
         self.amp_dtype = getattr(torch, dtype_name)
+        if self.amp_enabled and self.device.type == "cpu" and not _cpu_has_bf16():
+            self.logger.warning(
+                f"amp: bfloat16 autocast on a CPU without bfloat16 instructions "
+                f"({torch.backends.cpu.get_cpu_capability()}, no AVX512-BF16 / AMX): the bf16 ops are emulated and a "
+                f"step is slower than in float32 (benchmarks/bench_training.py --sizes knobs measures it); set "
+                f"amp.enabled=False on this machine")
 
     def _check_load_inputs(self, path) -> None:
         """Refuse ``load_from`` weights trained on inputs this config does not give (see nsmae.apis.metadata)."""
