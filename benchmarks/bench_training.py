@@ -152,7 +152,7 @@ def child(spec: dict) -> dict:
         overrides = dict(spec["overrides"])
         if "amp" in overrides:
             cfg["amp"] = overrides.pop("amp")
-        cfg.merge_from_dict(overrides)
+        cfg.merge_from_dict(overrides, allow_new_keys=True)  # with_cp, ray_subsample: arguments not in the config
         accum = int((cfg.get("optim_wrapper") or {}).get("accumulative_counts", 1))
         n *= accum  # whole optimiser steps: an accumulated step is `accum` loader iterations
         cfg.merge_from_dict({
@@ -166,6 +166,11 @@ def child(spec: dict) -> dict:
             torch.cuda.reset_peak_memory_stats()
         runner = Runner(cfg)
         runner.train()
+        for key, value in overrides.items():  # new keys were allowed: check that each knob reached its module
+            attr = key.rsplit(".", 1)[-1]
+            if attr in ("with_cp", "ray_subsample") and not any(
+                    getattr(m, attr, None) == value for m in runner.model.modules()):
+                raise SystemExit(f"bench_training: {key}={value!r} reached no module of the model")
         batch = int(cfg.train_dataloader.batch_size)
         device = str(getattr(runner, "device", "cpu"))
         gpu_gb = (torch.cuda.max_memory_allocated() / 2**30) if torch.cuda.is_available() else None
@@ -264,6 +269,8 @@ def main(argv=None) -> int:
                 _write_json(Path(args.json), rows)
     lines = ["", "| size | job | model | device | params (M) | batch | s / step | samples / s | peak RSS (GB) | "
              "peak GPU (GB) |", "|" + " --- |" * 10]
+    if not any(r["size"] != "knobs" for r in rows):
+        lines = []
     for r in (r for r in rows if r["size"] != "knobs"):
         gpu = "-" if r["gpu_peak_gb"] is None else f"{r['gpu_peak_gb']:.1f}"
         lines.append(f"| {r['size']} | {r['kind']} | {r['name']} | {r['device']} | {r['params_m']:.2f} | "
