@@ -17,7 +17,7 @@ DEMO_WORK_DIR ?= work_dirs/demo
 DEMO_DATA ?= data/synthetic
 PYTEST_ARGS ?=
 
-.PHONY: setup demo toy-demo test test-slow bench lint clean system-deps
+.PHONY: setup demo toy-demo test test-slow bench bench-anchors lint clean system-deps
 
 setup: $(STAMP)
 
@@ -56,6 +56,28 @@ test-slow: setup
 
 bench: setup
 	@set -e; for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; echo "== $$b"; $(PY) "$$b"; done
+
+# The kernel benchmarks against the REAL anchor libraries, side by side in one run: an ignored .venv-anchors/
+# with torch (the CPU wheel), spconv 2.3.8 (its CPU wheel), nerfacc 0.5.3 and numpy only (nsmae's ops need no
+# more; it is imported from plugin/ via PYTHONPATH, not installed). Without it each benchmark skips its anchor
+# rows and says so. BENCH_ANCHORS_ARGS goes to every benchmark, e.g. BENCH_ANCHORS_ARGS="--threads 1".
+ANCHORS_VENV := .venv-anchors
+ANCHORS_PY := $(ANCHORS_VENV)/bin/python
+ANCHORS_STAMP := $(ANCHORS_VENV)/.installed
+ANCHORS_SPEC := spconv==2.3.8 nerfacc==0.5.3 numpy
+KERNEL_BENCHES := benchmarks/bench_volume_rendering.py benchmarks/bench_bev_pool.py benchmarks/bench_voxelize.py \
+	benchmarks/bench_sparse_conv.py
+BENCH_ANCHORS_ARGS ?=
+
+$(ANCHORS_STAMP):
+	@test -x $(ANCHORS_PY) || $(PYTHON) -m venv $(ANCHORS_VENV)
+	$(ANCHORS_PY) -m pip install -q "$(TORCH_SPEC)" $(ANCHORS_SPEC)
+	$(ANCHORS_PY) -c "import torch, numpy, spconv, nerfacc; print('anchors ready: torch', torch.__version__, \
+		'spconv', spconv.__version__, 'nerfacc', nerfacc.__version__)"
+	@touch $(ANCHORS_STAMP)
+
+bench-anchors: $(ANCHORS_STAMP)
+	@set -e; for b in $(KERNEL_BENCHES); do echo "== $$b"; PYTHONPATH=plugin $(ANCHORS_PY) "$$b" $(BENCH_ANCHORS_ARGS); done
 
 # ruff (style, imports, line length) and the package's layering (the import-linter contracts in pyproject.toml).
 lint: setup

@@ -23,16 +23,18 @@ Settings:
   channels (the authors'), the BEV head one 3x3 conv on the BEV map, paper loss weights; batch 1 of a
   synthetic 256 x 704 frame, and the lidar branch at 0.075 m voxels (1440 x 1440 x 41 grid, a 32-beam
   synthetic sweep): SECOND-layout SparseEncoder -> 256 channels, ConvFuser 80 + 256 -> 256, the BEV head
-  on the fused map, 90 % of the voxels masked. ``--no-paper-lidar`` measures the camera branch + heads
+  on ``[e_I^BEV; e_L^BEV]`` (80 + 256 channels: the pre-trainer's default ``bev_input='concat'``, the paper
+  config's), 90 % of the voxels masked. ``--no-paper-lidar`` measures the camera branch + heads
   alone. (A 32-beam sweep has about a third of the voxels of a 9-sweep nuScenes cloud.)
 
 Usage::
 
-    python benchmarks/bench_pretrain_overhead.py [--quick] [--repeats 3] [--paper-repeats 2] [--threads N]
+    python benchmarks/bench_pretrain_overhead.py [--quick] [--repeats 3] [--paper-repeats 3] [--threads N]
         [--no-paper-lidar] [--settings tiny paper]
 
-``--quick``: one timed repeat of each case, and only the 512-ray variant in the paper setting (~2.5 min).
-The full run takes about 5 minutes on 2 cores.
+``--quick``: the tiny setting as in the full run (``--repeats`` timed repeats, median), the paper setting with
+only the 512-ray variant and ONE timed repeat per case: its paper figures are a smoke run, not a median, and
+the output says so (~3 min). The full run takes about 11 minutes at 1 thread on a 2-core AMD EPYC.
 On a machine shared with other jobs, ``--threads 1`` gives steadier numbers (two OpenMP threads
 contending for a busy core can be many times slower than one).
 """
@@ -41,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import platform
 import statistics
 import tempfile
@@ -49,6 +50,7 @@ import time
 from pathlib import Path
 
 import torch
+from anchors import machine_line
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_CONFIG = REPO / "configs" / "nsmae" / "nsmae_bevfusion-tiny_pretrain_synthetic.py"
@@ -122,7 +124,7 @@ def paper_setting(tmp: Path, with_lidar: bool):
                 encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [0, 1, 1]], [0, 0]], block_type="basicblock"),
             fuser=dict(type="ConvFuser", in_channels=[80, 256], out_channels=256),
         )
-        bev_channels = 256
+        bev_channels = 80 + 256  # the BEV head reads [e_I^BEV; e_L^BEV] (bev_input='concat', the paper config's)
     maskers = dict(img=dict(type="ImagePatchMasker", patch_size=8, ratio=0.5))
     if with_lidar:
         maskers["voxel"] = dict(type="VoxelMasker", ratio=0.9)
@@ -293,14 +295,20 @@ def run_setting(name: str, model, batch, repeats: int, variants, references) -> 
         if runs and runs[0].get("parts"):
             parts = {k: statistics.median(r["parts"].get(k, 0.0) for r in runs) for k in runs[0]["parts"]}
             print(f"  forward parts of '{label}': " + ", ".join(f"{k} {v:.3f} s" for k, v in parts.items()))
-    print(f"  ({repeats} timed repeat(s) after a warm-up, medians; ratio = NS-MAE step time / reference time)")
+    if repeats >= 3:
+        print(f"  ({repeats} timed repeats after a warm-up, interleaved, medians; ratio = NS-MAE step time / "
+              f"reference time)")
+    else:
+        print(f"  ({repeats} timed repeat{'s' if repeats > 1 else ''} after a warm-up: A SMOKE RUN, not a median of "
+              f"enough repeats; ratio = NS-MAE step time / reference time)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="one repeat; tiny + the paper's 512-ray variant only")
+    ap.add_argument("--quick", action="store_true",
+                    help="tiny as usual; paper: the 512-ray variant only, one repeat (a smoke run)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats per case of the tiny setting (median)")
-    ap.add_argument("--paper-repeats", type=int, default=2,
+    ap.add_argument("--paper-repeats", type=int, default=3,
                     help="timed repeats per case of the paper setting (a step takes 20-40 s on 2 cores)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--paper-lidar", action=argparse.BooleanOptionalAction, default=True,
@@ -312,10 +320,10 @@ def main() -> None:
     from nsmae import register_all_modules
 
     register_all_modules()
-    repeats = 1 if args.quick else args.repeats
-    print(f"machine: {platform.processor() or platform.machine()} ({platform.platform()}), "
-          f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"load average {os.getloadavg()[0]:.2f}; float32, train mode")
+    repeats = args.repeats
+    print(f"{machine_line(anchors=False)} | {platform.platform()}; float32, train mode")
+    if args.quick:
+        print("--quick: the paper setting runs one repeat per case (a smoke run: its paper figures are not medians)")
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench_pretrain_") as tmp:
         if "tiny" in args.settings:

@@ -1,54 +1,71 @@
-"""Speed of our pure-PyTorch sparse conv (nsmae.ops.sparse) against dense Conv3d, side by side.
+"""SECOND sparse encoder: ours (pure-PyTorch nsmae.ops.sparse) against the same encoder built from spconv 2.3.8.
 
 Input: a synthetic lidar sweep (40 beams from -30 to +10 degrees, ray-cast
 against a ground plane, parked cars and buildings, 2 cm range noise),
 voxelised at the paper's 0.075 x 0.075 x 0.2 m in x, y in [-54, 54], z in
 [-5, 3], so the voxels are clustered as real ones are (rings on the ground,
 car and wall surfaces); a random subset of ``--voxels`` of them (40k by
-default) is kept.
+default) is kept, 5 random input channels.
 
-1. ``encoder``: forward + backward of the SECOND / VoxelNet
-   :class:`~nsmae.models.lidar.SparseEncoder` in BEVFusion's nuScenes layout
-   (basic blocks, channels 16-32-64-128, output 256 x 180 x 180) at the full
-   grid 41 x 1440 x 1440, against the same network built from dense
-   ``nn.Conv3d`` (written below) on a grid ``--dense-factor`` times coarser in x
-   and y (the full grid would need ~90 GB per 16-channel activation), fed the
-   same sweep voxelised at the coarser size. Ratio = dense time / ours.
-2. ``real``: the same encoder on the real nuScenes LIDAR_TOP sweep of
-   ``../shared/data/mmdet3d_demo_nuscenes_sample`` (when present), mean-VFE
-   voxels at the paper geometry.
-3. ``layers``: single layers on the coarse grid, where both run on the same
-   input: ``SubMConv3d`` 32 -> 32 and a strided ``SparseConv3d`` 32 -> 64
-   against ``F.conv3d`` on the densified input (the dense result read at the
-   active sites must agree: the max difference is printed).
+1. ``encoder``: forward + backward of :class:`~nsmae.models.lidar.SparseEncoder` in the paper config's layout
+   (BEVFusion's nuScenes ``basicblock`` layout, channels 16-32-64-128, ``sparse_shape`` (41, 1440, 1440),
+   output 256 x 180 x 180) against the same network built from spconv 2.3.8 modules
+   (``spconv.pytorch`` ``SubMConv3d`` / ``SparseConv3d`` / ``SparseSequential``, the same ``indice_key`` sharing
+   as mmdet3d's encoder: ``subm1`` .. ``subm4``, ``spconv1`` .. ``spconv3``, ``spconv_down2``) with OUR weights
+   and norms copied in (both store the conv weight ``(C_out, kz, ky, kx, C_in)``: spconv 2.x's KRSC layout,
+   coordinates ``(b, z, y, x)``), on the same voxels. Checked first: the output features at the same output
+   coordinates, the BEV map, and the gradients of the input features and of every parameter (loss: the BEV map
+   times a fixed random tensor). Timed: medians of interleaved repeats at each ``--threads`` count (1 and 2 by
+   default; spconv's bundled OpenMP runtime is set to the same count).
+2. ``real``: the same on the real nuScenes LIDAR_TOP sweep of ``../shared/data/mmdet3d_demo_nuscenes_sample``
+   (when present), every voxel of it.
+3. ``layers``: one ``SubMConv3d`` 32 -> 32 and one strided ``SparseConv3d`` 32 -> 64 (k 3, s 2, p 1), ours vs
+   spconv's with the same weights, on the encoder's voxels (outputs compared).
 
-Timings are the minimum and the median over ``--repeats`` runs after one
-warm-up, on the CPU (or on ``--device cuda``, synchronised around every run,
-with the peak allocated CUDA memory of each part), with the machine and the load
-average printed; ratios use the minima. On a shared machine the median can be far above the minimum: a
-multi-threaded run waits for its second thread at every op (hundreds per
-layer here) whenever another process holds a core; ``--threads 1`` avoids that.
-Usage::
+spconv 2.3.8's CPU path needs two fixes, applied at run time by ``benchmarks/anchors.py`` (``patch_spconv_cpu``;
+nothing on disk is changed):
 
-    python benchmarks/bench_sparse_conv.py [--voxels 40000] [--repeats 3] [--dense-factor 8] [--device cuda]
-        [--json FILE]
+- its conv backward (``spconv.pytorch.ops.indice_conv_backward``) calls ``get_current_stream()``, i.e.
+  ``torch.cuda.current_stream()``, before it takes its CPU branch, so every backward raises "Torch not compiled
+  with CUDA enabled" on a CPU-only torch: the stream getter is made to return 0 (the CPU branch never uses it);
+- its CPU scatter-add (``SpconvOps.scatter_add_cpu``, ``GatherCPU::scatter_add`` in spconv/csrc/sparse/gather.py),
+  used by the forward and the backward of every conv, declares the row pointers ``buf`` / ``out_ptr`` outside
+  its OpenMP ``tv::kernel_1d`` lambda and captures them by reference: all threads share them, so with more than
+  one OpenMP thread rows are added into other threads' rows (measured: the input gradient of one 32-channel
+  SubMConv3d on 60k voxels off by up to 0.3, different every run, at 2 threads; exact at 1). The scatter-add is
+  done with torch's ``index_add_`` on views of the same buffers instead.
+
+Without spconv installed the spconv rows are skipped with a line saying so (``make bench-anchors``) and ours is
+timed alone. Usage::
+
+    python benchmarks/bench_sparse_conv.py [--voxels 40000] [--repeats 5] [--threads 1 2] [--device cuda]
+        [--json FILE] [--quick]
+
+``--quick``: 4000 voxels, 2 repeats, no real sweep: a smoke run.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import math
-import os
-import platform
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from _common import add_device_json_args, cuda_peak_gb, device_name, reset_peak, sync, write_json
-from torch import nn
+from _common import add_device_json_args, cuda_peak_gb, reset_peak, write_json
+from anchors import (
+    interleaved_times,
+    machine_line,
+    median,
+    patch_spconv_cpu,
+    skip_line,
+    spconv_conv_from,
+    spconv_encoder_from,
+    spconv_omp_threads,
+    spconv_own_scatter,
+    try_import,
+)
 
 from nsmae.models.lidar import SparseEncoder
 from nsmae.ops.sparse import SparseConv3d, SparseTensor, SubMConv3d
@@ -59,7 +76,7 @@ VOXEL = (0.075, 0.075, 0.2)
 GEOMETRY = Geometry([*RANGE_LO, 54.0, 54.0, 3.0], VOXEL)  # BEVFusion's nuScenes grid
 GRID_XYZ = GEOMETRY.grid_size  # (1440, 1440, 40)
 SPARSE_SHAPE = GEOMETRY.sparse_shape  # (41, 1440, 1440) Z, Y, X: BEVFusion pads z to 41
-ENCODER = dict(
+ENCODER = dict(  # the paper config's (configs/bevfusion, BEVFusion's nuScenes) sparse encoder
     encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
     encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (0, 1, 1)), (0, 0)),
     block_type="basicblock",
@@ -118,179 +135,274 @@ def voxel_sites(points, voxel, grid_xyz, num_voxels=None, seed=0):
     return torch.cat([torch.zeros(len(zyx), 1, dtype=torch.long), zyx], 1)
 
 
-# ---------------------------------------------------------------- dense reference network
-class DenseBasicBlock(nn.Module):
-    def __init__(self, c):
-        super().__init__()
-        self.conv1, self.bn1 = nn.Conv3d(c, c, 3, padding=1, bias=False), nn.BatchNorm3d(c)
-        self.conv2, self.bn2 = nn.Conv3d(c, c, 3, padding=1, bias=False), nn.BatchNorm3d(c)
-
-    def forward(self, x):
-        return F.relu(self.bn2(self.conv2(F.relu(self.bn1(self.conv1(x))))) + x)
+def rel(a, b) -> float:
+    """max |a - b| over max |b|."""
+    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp_min(1e-30)).item()
 
 
-def conv_bn_relu(c_in, c_out, k, s, p):
-    return nn.Sequential(nn.Conv3d(c_in, c_out, k, stride=s, padding=p, bias=False), nn.BatchNorm3d(c_out), nn.ReLU())
+def site_keys(indices, shape):
+    """(V,) int64 keys of (V, 4) sites (b, z, y, x) in a (Z, Y, X) grid."""
+    idx = indices.long()
+    z, y, x = shape
+    return ((idx[:, 0] * z + idx[:, 1]) * y + idx[:, 2]) * x + idx[:, 3]
 
 
-class DenseEncoder(nn.Module):
-    """The SparseEncoder's basic-block layout with dense Conv3d (submanifold convs become 'same' convs)."""
-
-    def __init__(self, in_channels, encoder_channels, encoder_paddings, output_channels, **_):
-        super().__init__()
-        layers = [conv_bn_relu(in_channels, 16, 3, 1, 1)]
-        c = 16
-        for i, (chans, pads) in enumerate(zip(encoder_channels, encoder_paddings)):
-            for j, (c_out, pad) in enumerate(zip(chans, pads)):
-                if j == len(chans) - 1 and i != len(encoder_channels) - 1:
-                    layers.append(conv_bn_relu(c, c_out, 3, 2, pad))
-                else:
-                    layers.append(DenseBasicBlock(c_out))
-                c = c_out
-        layers.append(conv_bn_relu(c, output_channels, (3, 1, 1), (2, 1, 1), 0))
-        self.net = nn.Sequential(*layers)
-
-    def forward(self, grid):
-        out = self.net(grid)  # (B, C, Z', Y', X')
-        b, c, z, y, x = out.shape
-        return out.reshape(b, c * z, y, x)
+def match_rows(idx_a, idx_b, shape):
+    """Row order of b matching a's rows by (b, z, y, x), or None when the two site sets differ."""
+    ka, kb = site_keys(idx_a, shape), site_keys(idx_b, shape)
+    if ka.numel() != kb.numel():
+        return None
+    oa, ob = ka.argsort(), kb.argsort()
+    if not torch.equal(ka[oa], kb[ob]):
+        return None
+    perm = torch.empty_like(oa)
+    perm[oa] = ob
+    return perm  # b[perm] lines up with a
 
 
-# ------------------------------------------------------------------------------- timing
-def timed(fn, repeats, device="cpu"):
-    """(min, median) seconds over ``repeats`` runs after one warm-up (synchronised on CUDA)."""
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return min(times), statistics.median(times)
+class Runner:
+    """Forward + backward of one encoder on fixed inputs; the loss is ``(bev * probe).sum()``."""
+
+    def __init__(self, kind, net, feats, sites, probe):
+        self.kind, self.net, self.feats, self.sites, self.probe = kind, net, feats, sites, probe
+        if kind == "spconv":
+            self.sites = sites.int()
+
+    def bev(self, x):
+        if self.kind == "ours":
+            return self.net(x, self.sites, 1)
+        dense = self.net(x, self.sites, 1).dense()  # (B, C, Z', Y', X')
+        b, c, z, y, w = dense.shape
+        return dense.reshape(b, c * z, y, w)
+
+    def __call__(self):
+        self.net.zero_grad(set_to_none=True)
+        x = self.feats.detach().requires_grad_(True)
+        bev = self.bev(x)
+        (bev * self.probe).sum().backward()
+        return bev.detach(), x.grad
 
 
-def fwd_bwd(model, *inputs):
+def run_once(kind, net, feats, sites, probe) -> dict:
+    """One forward + backward: conv_out's sparse output (sites, features), the BEV map and every gradient."""
+    captured = {}
+    hook = net.conv_out.register_forward_hook(lambda m, a, out: captured.__setitem__("out", out))
+    try:
+        bev, grad_x = Runner(kind, net, feats, sites, probe)()
+    finally:
+        hook.remove()
+    out = captured["out"]
+    return {"sites": out.indices.detach(), "features": out.features.detach(), "bev": bev, "grad_x": grad_x,
+            "grads": [(name, p.grad.detach().clone()) for name, p in net.named_parameters()]}
+
+
+def compare_runs(a, b, shape) -> dict:
+    """b against a: same output sites, features at them, BEV map, gradients (max |b - a| / max |a|)."""
+    perm = match_rows(a["sites"], b["sites"], shape)
+    out = {"output_sites": (len(a["sites"]), len(b["sites"])), "same_output_sites": perm is not None,
+           "features": rel(b["features"][perm], a["features"]) if perm is not None else float("nan"),
+           "bev": rel(b["bev"], a["bev"]), "grad_input": rel(b["grad_x"], a["grad_x"])}
+    if len(a["grads"]) != len(b["grads"]):
+        raise RuntimeError(f"{len(a['grads'])} vs {len(b['grads'])} parameters")
+    worst, worst_name = 0.0, ""
+    for (name, ga), (_, gb) in zip(a["grads"], b["grads"]):
+        if ga.shape != gb.shape:
+            raise RuntimeError(f"parameter {name}: {tuple(ga.shape)} vs {tuple(gb.shape)}")
+        e = rel(gb, ga)
+        if e > worst:
+            worst, worst_name = e, name
+    out.update(params=len(a["grads"]), grad_params=worst, grad_params_worst=worst_name)
+    return out
+
+
+def check_encoder(ours, feats, sites, probe) -> dict:
+    """spconv against ours in float32 and in float64 (nets rebuilt from copies of ours), and each float32 run
+    against its float64 run (what float32 rounding alone does to this network)."""
+    runs = {}
+    for dtype in (torch.float32, torch.float64):
+        mine = copy.deepcopy(ours).to(dtype)
+        theirs = spconv_encoder_from(mine)
+        args = (feats.to(dtype), sites, probe.to(dtype))
+        runs["ours", dtype] = run_once("ours", mine, *args)
+        runs["spconv", dtype] = run_once("spconv", theirs, *args)
+    shape = ours.output_shape
+    return {"spconv_vs_ours_float32": compare_runs(runs["ours", torch.float32], runs["spconv", torch.float32], shape),
+            "spconv_vs_ours_float64": compare_runs(runs["ours", torch.float64], runs["spconv", torch.float64], shape),
+            "ours_float32_vs_float64": compare_runs(runs["ours", torch.float64], runs["ours", torch.float32], shape),
+            "spconv_float32_vs_float64": compare_runs(runs["spconv", torch.float64], runs["spconv", torch.float32],
+                                                      shape)}
+
+
+def print_check(check):
+    c = check["spconv_vs_ours_float32"]
+    print(f"  check ({'same' if c['same_output_sites'] else 'DIFFERENT'} {c['output_sites'][0]} output sites; "
+          f"max |diff| / max |reference| of the features at them, the BEV map, the input-feature gradient, the "
+          f"worst of the {c['params']} parameter gradients):")
+    for key, label in [("spconv_vs_ours_float64", "spconv vs ours, float64"),
+                       ("spconv_vs_ours_float32", "spconv vs ours, float32"),
+                       ("ours_float32_vs_float64", "ours float32 vs float64"),
+                       ("spconv_float32_vs_float64", "spconv float32 vs float64")]:
+        c = check[key]
+        same = "" if c["same_output_sites"] else " DIFFERENT SITES"
+        print(f"    {label:27s} features {c['features']:.1e}, BEV {c['bev']:.1e}, d input {c['grad_input']:.1e}, "
+              f"d params {c['grad_params']:.1e} ({c['grad_params_worst']}){same}")
+
+
+def set_threads(n, have_spconv):
+    torch.set_num_threads(n)
+    if have_spconv:
+        spconv_omp_threads(n)
+
+
+def _own_scatter(runner):
     def run():
-        model.zero_grad(set_to_none=True)
-        model(*inputs).square().mean().backward()
+        with spconv_own_scatter():
+            return runner()
     return run
 
 
-def densify(features, sites, shape):
-    grid = torch.zeros(1, *shape, features.shape[1], device=features.device, dtype=features.dtype)
-    grid[sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3]] = features
-    return grid.permute(0, 4, 1, 2, 3).contiguous()  # (1, C, Z, Y, X)
+def time_encoders(label, ours, theirs, feats, sites, probe, threads, repeats, dev, have_spconv) -> dict:
+    report = {}
+    for n in threads:
+        rows = {"ours": Runner("ours", ours, feats, sites, probe)}
+        if theirs is not None:
+            rows["spconv"] = Runner("spconv", theirs, feats, sites, probe)
+            if n == 1 and dev.type == "cpu":  # spconv's own scatter-add cannot race at one thread: time it too
+                rows["spconv own scatter"] = _own_scatter(rows["spconv"])
+        if dev.type == "cpu":
+            set_threads(n, have_spconv)
+        reset_peak(dev)
+        times = interleaved_times(rows, repeats, warmup=1, device=dev)
+        med = {name: median(ts) for name, ts in times.items()}
+        entry = {name: {"median_s": med[name], "times_s": times[name]} for name in rows}
+        line = f"  {label}, {n} thread{'s' if n > 1 else ''}: ours {med['ours']:.3f} s"
+        if "spconv" in med:
+            entry["spconv_over_ours"] = med["spconv"] / med["ours"]
+            line += f", spconv {med['spconv']:.3f} s, spconv / ours {med['spconv'] / med['ours']:.2f}x"
+        if "spconv own scatter" in med:
+            entry["spconv_own_scatter_over_ours"] = med["spconv own scatter"] / med["ours"]
+            line += (f"; spconv with its own scatter-add (fix 2 off, exact at 1 thread) {med['spconv own scatter']:.3f}"
+                     f" s, {entry['spconv_own_scatter_over_ours']:.2f}x")
+        if dev.type == "cuda":
+            entry["cuda_peak_gb"] = cuda_peak_gb(dev)
+        print(line + f" (median of {repeats} interleaved)")
+        report[str(n)] = entry
+    return report
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--voxels", type=int, default=40000)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--dense-factor", type=int, default=8, help="coarsening in x and y of the dense grid")
-    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, nargs="+", default=None,
+                    help="torch (and spconv OpenMP) thread counts to time at (default on the CPU: 1 2)")
+    ap.add_argument("--quick", action="store_true", help="4000 voxels, 2 repeats, no real sweep: a smoke run")
     add_device_json_args(ap)
     args = ap.parse_args()
     dev = torch.device(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads = args.threads or ([1, 2] if dev.type == "cpu" else [torch.get_num_threads()])
+    if args.quick:
+        args.voxels, args.repeats = 4000, 2
     torch.manual_seed(0)
-    print(f"machine: {platform.platform()} | processor: {platform.processor() or platform.machine()} | "
-          f"torch {torch.__version__} | threads {torch.get_num_threads()} | load average "
-          f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}"
-          + (f" | device {dev} {device_name(dev)}" if dev.type == "cuda" else ""))
+    have_spconv = try_import("spconv.pytorch") is not None
+    if dev.type == "cpu":
+        set_threads(threads[0], have_spconv)
+    print(machine_line(dev))
+    if have_spconv and dev.type == "cpu":
+        fixes = patch_spconv_cpu()
+        print("spconv CPU fixes applied at run time (see the header): " + "; ".join(fixes))
+    elif not have_spconv:
+        print(skip_line("spconv rows", "spconv 2.3.8"))
+    if args.quick:
+        print("--quick: a smoke run at a small size; the timings are not the benchmark's")
 
     points = synthetic_sweep()
-    sites = voxel_sites(points, VOXEL, GRID_XYZ, args.voxels)
-    feats = torch.randn(len(sites), 5)
-    report = {"points": len(points), "voxels": len(sites), "sparse_shape": list(SPARSE_SHAPE)}
-    f = args.dense_factor
-    coarse_voxel = (VOXEL[0] * f, VOXEL[1] * f, VOXEL[2])
-    coarse_xyz = (GRID_XYZ[0] // f, GRID_XYZ[1] // f, GRID_XYZ[2])
-    coarse_shape = (SPARSE_SHAPE[0], coarse_xyz[1], coarse_xyz[0])
-    coarse_sites = voxel_sites(points, coarse_voxel, coarse_xyz)
-    report.update(coarse_shape=list(coarse_shape), coarse_voxels=len(coarse_sites))
-    print(f"sweep: {len(points)} points -> {len(sites)} voxels in {SPARSE_SHAPE} (Z, Y, X); "
-          f"coarse grid {coarse_shape}: {len(coarse_sites)} voxels")
+    sites = voxel_sites(points, VOXEL, GRID_XYZ, args.voxels).to(dev)
+    feats = torch.randn(len(sites), 5).to(dev)
+    report = {"points": len(points), "voxels": len(sites), "sparse_shape": list(SPARSE_SHAPE), "threads": threads,
+              "quick": args.quick}
+    print(f"sweep: {len(points)} points -> {len(sites)} voxels in {SPARSE_SHAPE} (Z, Y, X)")
 
     # 1. the encoder
-    ours = SparseEncoder(5, GEOMETRY, **ENCODER).to(dev)
-    feats, sites = feats.to(dev), sites.to(dev)
-    reset_peak(dev)
-    t_ours = timed(fwd_bwd(ours, feats, sites, 1), args.repeats, dev)
-    peak_ours = cuda_peak_gb(dev)
-    with torch.no_grad():
-        bev = ours(feats, sites, 1)
-    dense = DenseEncoder(5, **ENCODER).to(dev)
-    grid = densify(torch.randn(len(coarse_sites), 5).to(dev), coarse_sites.to(dev), coarse_shape)
-    reset_peak(dev)
-    t_dense = timed(fwd_bwd(dense, grid), max(1, args.repeats - 1), dev)
-    peak_dense = cuda_peak_gb(dev)
-    with torch.no_grad():
-        dense_bev = dense(grid)
-    print("\n[encoder] forward + backward, BEVFusion basic-block layout, channels 16-32-64-128 (min / median)")
-    print(f"  ours  sparse, grid {SPARSE_SHAPE}, {len(sites)} voxels -> {tuple(bev.shape)}: "
-          f"{t_ours[0]:7.3f} / {t_ours[1]:7.3f} s")
-    print(f"  dense Conv3d, grid {coarse_shape} ({f * f}x fewer cells) -> {tuple(dense_bev.shape)}: "
-          f"{t_dense[0]:7.3f} / {t_dense[1]:7.3f} s")
-    print(f"  ratio dense / ours: {t_dense[0] / t_ours[0]:.2f}x (the dense run has {f * f}x fewer cells)")
-    if dev.type == "cuda":
-        print(f"  peak allocated CUDA memory: ours {peak_ours:.2f} GB, dense {peak_dense:.2f} GB")
-    report["encoder"] = {
-        "ours": {"min_s": t_ours[0], "median_s": t_ours[1], "output": list(bev.shape), "cuda_peak_gb": peak_ours},
-        "dense": {"min_s": t_dense[0], "median_s": t_dense[1], "output": list(dense_bev.shape),
-                  "cuda_peak_gb": peak_dense},
-        "ratio_dense_over_ours": t_dense[0] / t_ours[0],
-    }
+    ours = SparseEncoder(5, GEOMETRY, **ENCODER).to(dev).train()
+    theirs = spconv_encoder_from(ours).to(dev).train() if have_spconv else None
+    probe = torch.randn(1, ours.out_channels, *ours.output_shape[1:], generator=torch.Generator().manual_seed(1))
+    probe = probe.to(dev)
+    print(f"\n[encoder] forward + backward, paper layout (basicblock, 16-32-64-128, output "
+          f"{ours.out_channels} x {ours.output_shape[1]} x {ours.output_shape[2]}), {len(sites)} voxels")
+    if theirs is not None:
+        report["encoder_check"] = check_encoder(ours, feats, sites, probe)
+        print_check(report["encoder_check"])
+    report["encoder"] = time_encoders("encoder", ours, theirs, feats, sites, probe, threads, args.repeats, dev,
+                                      have_spconv)
 
     # 2. the real nuScenes sweep
     sample = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mmdet3d_demo_nuscenes_sample"
-    found = sorted(sample.glob("*LIDAR_TOP*.pcd.bin")) if sample.is_dir() else []
+    found = sorted(sample.glob("*LIDAR_TOP*.pcd.bin")) if sample.is_dir() and not args.quick else []
     if found:
         pts = torch.from_numpy(np.fromfile(found[0], dtype=np.float32).reshape(-1, 5))
-        real_sites = voxel_sites(pts[:, :3], VOXEL, GRID_XYZ)
+        real_sites = voxel_sites(pts[:, :3], VOXEL, GRID_XYZ).to(dev)
         real_feats = torch.randn(len(real_sites), 5).to(dev)
-        reset_peak(dev)
-        t_real = timed(fwd_bwd(ours, real_feats, real_sites.to(dev), 1), args.repeats, dev)
-        print(f"\n[real] nuScenes LIDAR_TOP sweep, {len(pts)} points -> {len(real_sites)} voxels: "
-              f"forward + backward {t_real[0]:.3f} / {t_real[1]:.3f} s (min / median)")
-        report["real"] = {"points": len(pts), "voxels": len(real_sites), "min_s": t_real[0], "median_s": t_real[1],
-                          "cuda_peak_gb": cuda_peak_gb(dev)}
+        print(f"\n[real] nuScenes LIDAR_TOP sweep, {len(pts)} points -> {len(real_sites)} voxels")
+        report["real"] = {"points": len(pts), "voxels": len(real_sites)}
+        if theirs is not None:
+            report["real"]["check"] = check_encoder(ours, real_feats, real_sites, probe)
+            print_check(report["real"]["check"])
+        report["real"]["times"] = time_encoders("real sweep", ours, theirs, real_feats, real_sites, probe,
+                                                threads, args.repeats, dev, have_spconv)
 
-    # 3. single layers on the coarse grid, same input for both
-    print(f"\n[layers] forward + backward (min) on grid {coarse_shape}, {len(coarse_sites)} active sites, same input")
+    # 3. single layers on the encoder's voxels
+    if dev.type == "cpu":
+        set_threads(threads[0], have_spconv)
+    print(f"\n[layers] forward + backward on the {len(sites)} voxels, grid {SPARSE_SHAPE}, "
+          f"{threads[0]} thread{'s' if threads[0] > 1 else ''} (median of {args.repeats} interleaved)")
     c = 32
-    x_feats = torch.randn(len(coarse_sites), c).to(dev).requires_grad_(True)
-    coarse_sites = coarse_sites.to(dev)
-    x_grid = densify(x_feats.detach(), coarse_sites, coarse_shape).requires_grad_(True)
+    x_feats = torch.randn(len(sites), c).to(dev).requires_grad_(True)
+    spc = try_import("spconv.pytorch")
+    isites = sites.int()
     report["layers"] = {}
-    for name, layer, kw in [
-        ("SubMConv3d 32->32 k3", SubMConv3d(c, c, 3, bias=False), dict(padding=1)),
-        ("SparseConv3d 32->64 k3 s2 p1", SparseConv3d(c, 64, 3, stride=2, padding=1, bias=False),
-         dict(stride=2, padding=1)),
-    ]:
+    for name, layer in [("SubMConv3d 32->32 k3", SubMConv3d(c, c, 3, bias=False, indice_key="a")),
+                        ("SparseConv3d 32->64 k3 s2 p1", SparseConv3d(c, 64, 3, stride=2, padding=1, bias=False,
+                                                                     indice_key="b"))]:
         layer = layer.to(dev)
-        w = layer.weight.detach().permute(0, 4, 1, 2, 3).contiguous().requires_grad_(True)
+        rows = {"ours": lambda layer=layer: layer(SparseTensor(x_feats, sites, SPARSE_SHAPE, 1))}
+        entry = {}
+        if have_spconv:
+            twin = spconv_conv_from(layer).to(dev)
+            rows["spconv"] = lambda twin=twin: twin(spc.SparseConvTensor(x_feats, isites, list(SPARSE_SHAPE), 1))
+            with torch.no_grad():
+                a, b = rows["ours"](), rows["spconv"]()
+                perm = match_rows(a.indices, b.indices, a.spatial_shape)
+                entry["features_rel_err"] = rel(b.features[perm], a.features) if perm is not None else float("nan")
 
-        def run_sparse(layer=layer):
-            out = layer(SparseTensor(x_feats, coarse_sites, coarse_shape, 1))
-            out.features.square().sum().backward()
-            return out
+        def fb(fn):
+            def run():
+                x_feats.grad = None
+                fn().features.square().sum().backward()
+            return run
 
-        def run_dense(w=w, kw=kw):
-            F.conv3d(x_grid, w, **kw).square().sum().backward()
+        times = interleaved_times({k: fb(fn) for k, fn in rows.items()}, args.repeats, warmup=1, device=dev)
+        med = {k: median(ts) for k, ts in times.items()}
+        line = f"  {name:30s} ours {med['ours'] * 1e3:8.1f} ms"
+        if "spconv" in med:
+            line += (f"  spconv {med['spconv'] * 1e3:8.1f} ms  spconv / ours {med['spconv'] / med['ours']:5.2f}x  "
+                     f"(outputs: max |diff| / max |ours| {entry['features_rel_err']:.1e})")
+            entry["spconv_over_ours"] = med["spconv"] / med["ours"]
+        print(line)
+        entry.update({k: {"median_s": v, "times_s": times[k]} for k, v in med.items()})
+        report["layers"][name] = entry
 
-        t_s = timed(run_sparse, args.repeats, dev)[0]
-        t_d = timed(run_dense, args.repeats, dev)[0]
-        with torch.no_grad():
-            out = layer(SparseTensor(x_feats, coarse_sites, coarse_shape, 1))
-            ref = F.conv3d(x_grid, w, **kw).permute(0, 2, 3, 4, 1)  # (1, Z', Y', X', C)
-            idx = out.indices
-            err = (out.features - ref[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]).abs().max().item()
-        print(f"  {name:30s} ours {t_s * 1e3:8.1f} ms  dense {t_d * 1e3:8.1f} ms  ratio dense / ours "
-              f"{t_d / t_s:6.2f}x  (max |diff| at active sites {err:.1e})")
-        report["layers"][name] = {"ours_min_s": t_s, "dense_min_s": t_d, "ratio_dense_over_ours": t_d / t_s,
-                                  "max_abs_diff": err}
+    if have_spconv:
+        print("\nratios (spconv time / ours, forward + backward; > 1: ours is faster):")
+        for n, e in report["encoder"].items():
+            extra = ""
+            if "real" in report:
+                extra = f", real sweep {report['real']['times'][n]['spconv_over_ours']:.2f}x"
+            own = e.get("spconv_own_scatter_over_ours")
+            own = f" (spconv with its own scatter-add: {own:.2f}x)" if own is not None else ""
+            print(f"  {n} thread{'s' if n != '1' else ''}: encoder {e['spconv_over_ours']:.2f}x{own}{extra}")
+        print("  layers (" + f"{threads[0]} thread): " + ", ".join(
+            f"{name} {e['spconv_over_ours']:.2f}x" for name, e in report["layers"].items()))
     write_json(args.json, "bench_sparse_conv", dev, args, report)
 
 

@@ -1,169 +1,187 @@
-"""Speed of nsmae.ops.volume_rendering.render_rays against a naive autograd version, side by side.
+"""Volume rendering: nsmae.ops.volume_rendering.render_rays against nerfacc 0.5.3 and the best naive form.
 
-Times forward + backward (gradients to sigma and values; the rendered values,
-depth and acc all feed the loss) for rays of S samples with C channels:
+Forward + backward of R rays x S samples with C channels (float32; default 16384 x 64 at C = 3 and C = 32), the
+rendered values, depth and opacity all feeding the loss (random incoming gradients), gradients to ``sigma`` and
+to the values. Rows, side by side in one run:
 
-- ``ours``: :func:`nsmae.ops.volume_rendering.render_rays` (one log-space cumsum,
-  ``w_i = T_i - T_{i+1}``, hand-written backward);
-- ``ours_cf``: the same with the values stored (R, C, S) and passed as a
-  transposed view (the layout the render heads produce; no copy inside);
-- ``naive``: the textbook formula written below with plain autograd
-  (exclusive cumsum, ``exp``, ``1 - exp``, products, sums);
-- ``nerfacc``: nerfacc's ``render_weight_from_density`` + weighted sums, only
-  where nerfacc is installed (it is never a dependency of nsmae).
+- ``ours``: :func:`nsmae.ops.volume_rendering.render_rays` (public op, whatever it is today);
+- ``nerfacc``: nerfacc 0.5.3's torch path on dense rays, as its own ``nerfacc.rendering`` composes it:
+  ``render_weight_from_density(t_starts, t_ends, sigmas)`` (``exp(-exclusive_sum(sigma dt))`` and
+  ``1 - exp(-sigma dt)``), then ``accumulate_along_rays(weights, values)``, ``(weights, None)`` for the opacity
+  and ``(weights, t_starts[..., None])`` for the depth (nerfacc's depth uses the sample mid-points and divides by
+  the opacity; here it uses the starts, undivided, to compute the same quantity as ours). Skipped, with a line
+  saying so, where nerfacc is not installed (``make bench-anchors``);
+- ``naive``: the best plain-autograd form: one log-space cumsum for the exclusive transmittance,
+  ``w = T (1 - exp(-sigma delta))``, the weighted sum of the values as one ``torch.bmm`` (no (R, S, C)
+  temporary), depth ``w @ t``, opacity ``w.sum(-1)``.
 
-It also prints the fraction of the memory-bandwidth floor: the bytes a
-perfect fused kernel must read and write (inputs, outputs, incoming and outgoing
-gradients, float32), divided by the bandwidth of ``torch.Tensor.copy_`` measured
-here, against the measured time. Usage::
+Layout (the render heads'): ``plugin/nsmae/models/renderers/perspective.py`` lays the radiance out
+``(rays, C, D)`` contiguous and hands ``render_rays`` the ``(rays, D, C)`` transposed view (``values_rays``); the
+BEV head does the same. Every row here gets the values stored ``(R, C, S)`` contiguous, as that view (nerfacc's
+``accumulate_along_rays`` reads ``(R, S, C)``), and ``sigma`` as a contiguous ``(R, S)``; the value gradients are
+compared in the stored layout.
 
-    python benchmarks/bench_volume_rendering.py [--rays 16384] [--samples 64] [--channels 3] [--device cuda]
-        [--json FILE]
+Checks: every row's outputs AND its gradients w.r.t. ``sigma`` and the values against a float64 evaluation of the
+same formula (the naive form in float64), as the max abs error over the max abs reference value.
+
+Timing: medians of interleaved repeats (the rows alternate, the order rotated every repeat, after warm-up
+rounds). Ratios: anchor time / ours. Bandwidth floor: the bytes a perfect fused forward + backward must move
+(read sigma and the values, write rendered / depth / opacity; backward: read the incoming gradients, read sigma
+and the values again, write both gradients; float32) over the copy bandwidth of ``Tensor.copy_`` measured in the
+same run; "of the floor" = floor time / measured time. Usage::
+
+    python benchmarks/bench_volume_rendering.py [--rays 16384] [--samples 64] [--channels 3 32] [--repeats 15]
+        [--threads N] [--device cuda] [--json FILE] [--quick]
+
+``--quick``: 2048 rays x 32 samples, 5 repeats (a smoke run; its timings mean little).
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
-import time
 
 import torch
 from _common import write_json
+from anchors import copy_bandwidth, machine_line, median, skip_line, try_import
+from anchors import interleaved_times as timed_rows
 
 from nsmae.ops.volume_rendering import render_rays
 
 
-def naive_render(sigma, values, deltas, near=0.0):
-    """(R, S), (R, S, C), (S,) -> rendered (R, C), depth (R,), acc (R,) with plain autograd."""
+def naive_render(sigma, values_cf, deltas, t, near):
+    """(R, S), (R, C, S), (S,), (S,) -> rendered (R, C), depth (R,), acc (R,): the best plain-autograd form."""
     tau = sigma * deltas
-    trans = torch.exp(-(torch.cumsum(tau, dim=-1) - tau))
-    weights = trans * (1 - torch.exp(-tau))
-    t = torch.cumsum(deltas, dim=-1) - deltas
-    rendered = (weights.unsqueeze(-1) * values).sum(-2)
-    return rendered, (weights * t).sum(-1) + near, weights.sum(-1)
+    trans = torch.exp(tau - torch.cumsum(tau, dim=-1))  # exclusive: exp(-sum_{j<i} tau_j)
+    weights = trans * -torch.expm1(-tau)
+    rendered = torch.bmm(values_cf, weights.unsqueeze(-1)).squeeze(-1)  # (R, C, S) @ (R, S, 1)
+    return rendered, weights @ t + near, weights.sum(-1)
 
 
-def ours_render(sigma, values, deltas, near=0.0):
-    out = render_rays(sigma, values, deltas, near=near)
+def ours_render(sigma, values_cf, deltas, t, near):
+    out = render_rays(sigma, values_cf.transpose(1, 2), deltas, near=near, t=t)
     return out.rendered, out.depth, out.acc
 
 
-def ours_channel_first(sigma, values, deltas, near=0.0):
-    """Same, with the values stored (R, C, S) (as the render heads lay them out) and passed as a view."""
-    out = render_rays(sigma, values.transpose(1, 2), deltas, near=near)
-    return out.rendered, out.depth, out.acc
-
-
-def nerfacc_render(sigma, values, deltas, near=0.0):
+def nerfacc_render(sigma, values_cf, deltas, t, near):
     import nerfacc
 
     num_rays, num_samples = sigma.shape
-    t = torch.cumsum(deltas, dim=-1) - deltas
     t_starts = t.expand(num_rays, num_samples)
-    t_ends = t_starts + deltas
-    weights, _, _ = nerfacc.render_weight_from_density(t_starts, t_ends, sigma)
-    rendered = (weights.unsqueeze(-1) * values).sum(-2)
-    return rendered, (weights * t).sum(-1) + near, weights.sum(-1)
+    t_ends = (t + deltas).expand(num_rays, num_samples)
+    weights, _trans, _alphas = nerfacc.render_weight_from_density(t_starts, t_ends, sigma)
+    rendered = nerfacc.accumulate_along_rays(weights, values_cf.transpose(1, 2))  # (R, S, C) view
+    acc = nerfacc.accumulate_along_rays(weights, None)
+    depth = nerfacc.accumulate_along_rays(weights, t_starts[..., None])
+    return rendered, depth.squeeze(-1) + near, acc.squeeze(-1)
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+def forward_backward(fn, sigma, values_cf, deltas, t, near, grads):
+    """Outputs and the gradients w.r.t. sigma and the values (in the stored (R, C, S) layout)."""
+    s = sigma.detach().requires_grad_(True)
+    v = values_cf.detach().requires_grad_(True)
+    outs = fn(s, v, deltas, t, near)
+    torch.autograd.backward(outs, grads)
+    return outs, s.grad, v.grad
 
 
-def time_fn(fn, sigma, values, deltas, grads, repeats, device):
-    """Median seconds of one forward + backward."""
-    times = []
-    if fn is ours_channel_first:
-        values = values.transpose(1, 2).contiguous()  # (R, C, S), laid out before timing
-    for i in range(repeats + 2):
-        s = sigma.detach().requires_grad_(True)
-        v = values.detach().requires_grad_(True)
-        _sync(device)
-        t0 = time.perf_counter()
-        outs = fn(s, v, deltas, 1.0)
-        torch.autograd.backward(outs, grads)
-        _sync(device)
-        if i >= 2:  # warm-up
-            times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
+def rel_err(x, ref) -> float:
+    return ((x.double() - ref).abs().max() / ref.abs().max().clamp_min(1e-30)).item()
 
 
-def copy_bandwidth(device, nbytes=256 << 20, repeats=5):
-    """Bytes per second (read + write) of torch.Tensor.copy_ on a large float32 buffer."""
-    src = torch.empty(nbytes // 4, device=device).uniform_()
-    dst = torch.empty_like(src)
-    best = float("inf")
-    for _ in range(repeats):
-        _sync(device)
-        t0 = time.perf_counter()
-        dst.copy_(src)
-        _sync(device)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * nbytes / best
+def floor_bytes(num_rays, num_samples, channels, itemsize=4):
+    """Bytes a fused forward + backward must move: inputs and outputs, incoming and outgoing gradients."""
+    inputs = num_rays * num_samples * (1 + channels)  # sigma, values
+    outputs = num_rays * (channels + 2)  # rendered, depth, acc
+    forward = inputs + outputs
+    backward = outputs + inputs + inputs  # read incoming gradients, re-read sigma and values, write their grads
+    return itemsize * (forward + backward)
 
 
-def floor_bytes(num_rays, num_samples, channels):
-    """Bytes a fused forward + backward must move (float32): inputs, outputs, gradients."""
-    rs, r = num_rays * num_samples, num_rays
-    forward = rs * (1 + channels) + r * (channels + 2)  # read sigma, values; write rendered, depth, acc
-    backward = rs * (1 + channels) + r * (channels + 2) + rs * (1 + channels)  # re-read inputs, grads; write grads
-    return 4 * (forward + backward)
+def run_case(rows, r, s, c, repeats, device, bandwidth):
+    gen = torch.Generator().manual_seed(c)
+    sigma = (torch.rand(r, s, generator=gen) * 2).to(device)
+    values_cf = torch.rand(r, c, s, generator=gen).to(device)  # stored (R, C, S): the render heads' layout
+    deltas = torch.full((s,), 0.5).to(device)
+    t = torch.cumsum(deltas, 0) - deltas
+    near = 1.0
+    grads = tuple(torch.randn(shape, generator=gen).to(device) for shape in ((r, c), (r,), (r,)))
+
+    ref_outs, ref_gs, ref_gv = forward_backward(
+        naive_render, sigma.double(), values_cf.double(), deltas.double(), t.double(), near,
+        tuple(g.double() for g in grads))
+    errors = {}
+    for name, fn in rows.items():
+        outs, gs, gv = forward_backward(fn, sigma, values_cf, deltas, t, near, grads)
+        errors[name] = {
+            "forward": max(rel_err(o, ref) for o, ref in zip(outs, ref_outs)),
+            "grad_sigma": rel_err(gs, ref_gs),
+            "grad_values": rel_err(gv, ref_gv),
+        }
+        del outs, gs, gv
+    del ref_outs, ref_gs, ref_gv
+
+    fns = {name: (lambda fn=fn: forward_backward(fn, sigma, values_cf, deltas, t, near, grads))
+           for name, fn in rows.items()}
+    times = timed_rows(fns, repeats, warmup=2, device=device)
+    med = {name: median(ts) for name, ts in times.items()}
+    floor_s = floor_bytes(r, s, c) / bandwidth
+
+    print(f"\nR = {r} rays x S = {s} samples x C = {c} channels, float32, forward + backward "
+          f"(median of {repeats} interleaved repeats); bandwidth floor {floor_s * 1e3:.2f} ms "
+          f"({floor_bytes(r, s, c) / 1e6:.0f} MB)")
+    print(f"  {'row':8s} {'fwd+bwd':>10s} {'row / ours':>11s} {'of floor':>9s}   "
+          f"{'err vs float64: fwd':>20s} {'d sigma':>9s} {'d values':>9s}")
+    for name in rows:
+        e = errors[name]
+        print(f"  {name:8s} {med[name] * 1e3:8.2f}ms {med[name] / med['ours']:10.2f}x {floor_s / med[name]:8.1%}   "
+              f"{e['forward']:20.1e} {e['grad_sigma']:9.1e} {e['grad_values']:9.1e}")
+    return {
+        "rays": r, "samples": s, "channels": c, "floor_s": floor_s, "floor_bytes": floor_bytes(r, s, c),
+        "rows": {name: {"median_s": med[name], "times_s": times[name], "over_ours": med[name] / med["ours"],
+                        "floor_fraction": floor_s / med[name], "rel_err_vs_float64": errors[name]}
+                 for name in rows},
+    }
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rays", type=int, default=16384)
     parser.add_argument("--samples", type=int, default=64)
-    parser.add_argument("--channels", type=int, default=3)
+    parser.add_argument("--channels", type=int, nargs="+", default=[3, 32])
     parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--quick", action="store_true", help="2048 rays x 32 samples, 5 repeats: a smoke run")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", metavar="FILE", help="also write the results to this JSON file")
     args = parser.parse_args()
+    if args.quick:
+        args.rays, args.samples, args.repeats = 2048, 32, 5
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    gen = torch.Generator().manual_seed(0)
-    r, s, c = args.rays, args.samples, args.channels
-    sigma = (torch.rand(r, s, generator=gen) * 2).to(device)
-    values = torch.rand(r, s, c, generator=gen).to(device)
-    deltas = torch.full((s,), 0.5).to(device)
-    grads = tuple(torch.randn(shape, generator=gen).to(device) for shape in ((r, c), (r,), (r,)))
 
-    # Same answers (forward and gradients) before timing anything.
-    ref = naive_render(sigma.double(), values.double(), deltas.double())
-    mine = ours_render(sigma, values, deltas)
-    err = max((a.double() - b).abs().max().item() for a, b in zip(mine, ref))
-
-    print(f"machine: {platform.processor() or platform.machine()} | device {device} "
-          f"{torch.cuda.get_device_name(device) if device.type == 'cuda' else ''}| "
-          f"torch {torch.__version__} | threads {torch.get_num_threads()}")
-    print(f"rays R={r}, samples S={s}, channels C={c}, float32, forward + backward; "
-          f"max |ours - float64 naive| = {err:.2e}")
-    results = {}
-    candidates = [("naive", naive_render), ("ours", ours_render), ("ours_cf", ours_channel_first)]
-    try:
-        import nerfacc  # noqa: F401
-
-        candidates.append(("nerfacc", nerfacc_render))
-    except ImportError:
-        print("nerfacc: not installed, skipped")
-    # Interleave the candidates so that machine load drifts affect all alike.
-    for _ in range(3):
-        for name, fn in candidates:
-            results.setdefault(name, []).append(time_fn(fn, sigma, values, deltas, grads, args.repeats, device))
+    print(machine_line(device))
+    print("values stored (R, C, S) contiguous and passed as the (R, S, C) view (the render heads' layout); "
+          "sigma (R, S) contiguous")
+    rows = {"ours": ours_render}
+    if try_import("nerfacc") is not None:
+        rows["nerfacc"] = nerfacc_render
+    else:
+        print(skip_line("nerfacc row", "nerfacc 0.5.3"))
+    rows["naive"] = naive_render
     bandwidth = copy_bandwidth(device)
-    floor_s = floor_bytes(r, s, c) / bandwidth
-    naive_t = min(results["naive"])
-    print(f"copy_ bandwidth {bandwidth / 1e9:.1f} GB/s -> memory floor {floor_s * 1e3:.2f} ms")
-    for name, ts in results.items():
-        best = min(ts)
-        print(f"{name:8s} {best * 1e3:8.2f} ms   {best / naive_t:5.2f}x naive   "
-              f"{floor_s / best:6.1%} of the bandwidth floor")
+    print(f"copy bandwidth (Tensor.copy_, read + write): {bandwidth / 1e9:.1f} GB/s")
+    if args.quick:
+        print("--quick: a smoke run at a small size; the timings are not the benchmark's")
+    cases = [run_case(rows, args.rays, args.samples, c, args.repeats, device, bandwidth) for c in args.channels]
+    print("\nratios (anchor time / ours; > 1: ours is faster):")
+    for case in cases:
+        ratios = ", ".join(f"{name} {row['over_ours']:.2f}x" for name, row in case["rows"].items() if name != "ours")
+        print(f"  C = {case['channels']:3d}: {ratios}; ours at {case['rows']['ours']['floor_fraction']:.1%} "
+              f"of the bandwidth floor")
     write_json(args.json, "bench_volume_rendering", device, args, {
-        "rays": r, "samples": s, "channels": c, "max_abs_err_vs_float64": err,
-        "copy_bandwidth_gb_s": bandwidth / 1e9, "floor_s": floor_s,
-        "methods": {name: {"best_s": min(ts), "medians_s": ts, "vs_naive": min(ts) / naive_t,
-                           "floor_fraction": floor_s / min(ts)} for name, ts in results.items()},
+        "copy_bandwidth_gb_s": bandwidth / 1e9, "layout": "values (R, C, S) stored, (R, S, C) view",
+        "cases": cases, "quick": args.quick,
     })
 
 
