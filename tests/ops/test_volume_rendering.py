@@ -221,3 +221,87 @@ def test_cuda_matches_cpu():
     gpu = render_rays(sigma.cuda(), values.cuda(), deltas.cuda(), near=1.0)
     for a, b in zip(cpu, gpu):
         torch.testing.assert_close(a, b.cpu(), rtol=1e-5, atol=1e-5)
+
+
+def _edge_rays(num_rays, num_samples, channels, seed):
+    """float64 rays with the edge cases the hand-written backward must get right."""
+    gen = torch.Generator().manual_seed(seed)
+    sigma = torch.rand(num_rays, num_samples, generator=gen, dtype=torch.float64) * 3
+    sigma[torch.rand(num_rays, num_samples, generator=gen) < 0.3] = 0  # masked (zero-density) samples
+    sigma[0] = 0  # an empty ray
+    sigma[1, 0] = 1e4  # opaque at the first sample: nothing behind it gets weight
+    sigma[2, num_samples // 2] = 60  # a wall half way
+    sigma[3, -1] = 0  # zero density at the last sample only
+    values = torch.rand(num_rays, num_samples, channels, generator=gen, dtype=torch.float64)
+    deltas = torch.rand(num_samples, generator=gen, dtype=torch.float64) * 0.5 + 0.05
+    grads = [torch.randn(shape, generator=gen, dtype=torch.float64) for shape in (
+        (num_rays, num_samples), (num_rays, num_samples), (num_rays, channels), (num_rays,), (num_rays,))]
+    return sigma, values, deltas, grads
+
+
+def _layout(values, layout):
+    """(R, S, C) values in the requested memory layout, same shape (channel-first = the heads' layout)."""
+    if layout == "channel_first":
+        return values.transpose(1, 2).contiguous().transpose(1, 2)
+    if layout == "strided":  # neither layout (channel stride 2): copied once inside
+        wide = values.new_zeros((*values.shape[:-1], 2 * values.shape[-1]))
+        wide[..., ::2] = values
+        return wide[..., ::2]
+    return values.contiguous()
+
+
+@pytest.mark.parametrize("channels", [3, 32])
+@pytest.mark.parametrize("layout", ["channel_first", "channel_last", "strided"])
+@pytest.mark.parametrize("outputs", ["all", "rendered_depth_acc"])
+def test_forward_and_gradients_match_float64_loop(channels, layout, outputs):
+    """Forward AND gradients (sigma, values) against autograd through the float64 loop, in float64 and float32."""
+    sigma, values, deltas, grads = _edge_rays(7, 16, channels, seed=channels)
+    if outputs != "all":
+        grads[0] = grads[1] = None  # no weight / transmittance gradient: the backward's short path
+    s_ref, v_ref = sigma.clone().requires_grad_(True), values.clone().requires_grad_(True)
+    ref = _reference(s_ref, v_ref, deltas, near=0.5)
+    torch.autograd.backward([x for x, g in zip(ref, grads) if g is not None], [g for g in grads if g is not None])
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 2e-5)):
+        s = sigma.to(dtype).clone().requires_grad_(True)
+        v = _layout(values.to(dtype), layout).detach().requires_grad_(True)
+        out = render_rays(s, v, deltas.to(dtype), near=0.5)
+        for got, want, name in zip(out, ref, ("weights", "transmittance", "rendered", "depth", "acc")):
+            torch.testing.assert_close(got.double(), want.detach(), rtol=tol, atol=tol, msg=f"{name} {dtype}")
+        torch.autograd.backward([x for x, g in zip(out, grads) if g is not None],
+                                [g.to(dtype) for g in grads if g is not None])
+        scale = s_ref.grad.abs().max().item()
+        torch.testing.assert_close(s.grad.double(), s_ref.grad, rtol=tol, atol=tol * scale, msg=f"dsigma {dtype}")
+        torch.testing.assert_close(v.grad.double(), v_ref.grad, rtol=tol, atol=tol, msg=f"dvalues {dtype}")
+        assert s.grad[1, 1:].abs().max() <= tol * scale  # behind the opaque first sample: no gradient
+        assert v.grad[0].abs().max() == 0  # the empty ray renders nothing
+
+
+@pytest.mark.parametrize("channels,layout", [(3, "channel_last"), (5, "channel_first"), (5, "channel_last")])
+def test_gradcheck_all_outputs_bmm_and_fma_paths(channels, layout):
+    """gradcheck (float64) of every output at once, for the few-channel FMA path and the bmm path."""
+    sigma, values, deltas, _ = _edge_rays(5, 6, channels, seed=1)
+    sigma = sigma.clamp(max=8).requires_grad_(True)
+    values = _layout(values, layout).detach().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda s, v: tuple(render_rays(s, v, deltas, near=0.3, background="far")),
+                                    (sigma, values))
+
+
+def test_partial_gradients():
+    """Only some inputs need a gradient, or only some outputs feed the loss."""
+    sigma, values, deltas, grads = _edge_rays(6, 10, 3, seed=2)
+    ref_s, ref_v = sigma.clone().requires_grad_(True), values.clone().requires_grad_(True)
+    _reference(ref_s, ref_v, deltas)[2].mul(grads[2]).sum().backward()
+    s, v = sigma.clone().requires_grad_(True), values.clone()  # values need no gradient
+    render_rays(s, v, deltas).rendered.mul(grads[2]).sum().backward()
+    torch.testing.assert_close(s.grad, ref_s.grad, rtol=1e-10, atol=1e-12)
+    s, v = sigma.clone(), values.clone().requires_grad_(True)  # sigma needs no gradient
+    render_rays(s, v, deltas).rendered.mul(grads[2]).sum().backward()
+    torch.testing.assert_close(v.grad, ref_v.grad, rtol=1e-10, atol=1e-12)
+    # Only the weights feed the loss: the values get a zero (None) gradient, sigma the weights' one.
+    s, v = sigma.clone().requires_grad_(True), values.clone().requires_grad_(True)
+    out = render_rays(s, v, deltas)
+    (out.weights * grads[0]).sum().backward()
+    ref_s.grad = None
+    (_reference(ref_s, values, deltas)[0] * grads[0]).sum().backward()
+    torch.testing.assert_close(s.grad, ref_s.grad, rtol=1e-10, atol=1e-12)
+    assert v.grad is None or v.grad.abs().max() == 0

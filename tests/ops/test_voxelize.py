@@ -119,3 +119,37 @@ def test_bad_arguments():
         voxelize(torch.zeros(5, 3), [1, 0.4, 1], [0, 0, 0, 1, 1, 1], 2)  # no longer rounded to 2 or 3 rows
     with pytest.raises(ConfigError, match="max_points_per_voxel"):
         voxelize(torch.zeros(5, 3), [1, 1, 1], [0, 0, 0, 1, 1, 1], 0)
+
+
+def _sweep(n=4000, seed=0):
+    """A lidar-like sweep: dense near the sensor (many voxels with several points), sparse far away."""
+    rng = np.random.default_rng(seed)
+    r = np.minimum(rng.exponential(3.0, n) + 0.3, 12.0)
+    az = rng.uniform(-np.pi, np.pi, n)
+    pts = np.stack([r * np.cos(az), r * np.sin(az), rng.uniform(-1.5, 1.5, n), rng.uniform(0, 1, n)], axis=1)
+    return pts.astype(np.float32)
+
+
+@pytest.mark.parametrize("max_voxels", [None, 700])
+def test_lidar_like_sweep_matches_dict_reference(max_voxels):
+    pts = _sweep()
+    vs, rng = [0.2, 0.2, 0.5], [-8.0, -8.0, -1.0, 8.0, 8.0, 1.0]  # part of the sweep lies outside
+    voxels, coords, num = voxelize(torch.from_numpy(pts), vs, rng, 3, max_voxels)
+    rv, rc, rn = reference_voxelize(pts, vs, rng, 3, max_voxels)
+    assert (rn == 1).any() and (rn == 3).any() and (max_voxels is None or len(rn) == max_voxels)
+    np.testing.assert_array_equal(coords.numpy(), rc)
+    np.testing.assert_array_equal(num.numpy(), rn)
+    np.testing.assert_array_equal(voxels.numpy(), rv)
+
+
+def test_nan_inf_and_far_points_are_dropped():
+    pts = _cloud(300, seed=4)
+    bad = np.array([[np.nan, 0.1, 0.1, 0, 0], [0.1, np.inf, 0.1, 0, 0], [-np.inf, 0.1, 0.1, 0, 0],
+                    [1e30, 0.1, 0.1, 0, 0], [0.1, 0.1, -1e30, 0, 0], [0.1, np.nan, np.nan, 0, 0]], dtype=np.float32)
+    mixed = np.concatenate([pts[:100], bad[:3], pts[100:], bad[3:]])  # interleaved with good points
+    vs, rng = [0.5, 0.5, 0.4], [-4.0, -4.0, -1.2, 4.0, 4.0, 1.2]
+    voxels, coords, num = voxelize(torch.from_numpy(mixed), vs, rng, 4, 50)
+    rv, rc, rn = reference_voxelize(pts, vs, rng, 4, 50)  # the same cloud without the bad points
+    np.testing.assert_array_equal(coords.numpy(), rc)
+    np.testing.assert_array_equal(num.numpy(), rn)
+    np.testing.assert_array_equal(voxels.numpy(), rv)
