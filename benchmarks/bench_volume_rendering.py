@@ -57,6 +57,23 @@ def naive_render(sigma, values_cf, deltas, t, near):
     return rendered, weights @ t + near, weights.sum(-1)
 
 
+def naive_render_cl(sigma, values_cl, deltas, t, near):
+    """The naive form on values stored (R, S, C) contiguous, its own best layout: bmm (R, 1, S) @ (R, S, C)."""
+    tau = sigma * deltas
+    trans = torch.exp(tau - torch.cumsum(tau, dim=-1))
+    weights = trans * -torch.expm1(-tau)
+    rendered = torch.bmm(weights.unsqueeze(1), values_cl).squeeze(1)
+    return rendered, weights @ t + near, weights.sum(-1)
+
+
+def ours_render_cl(sigma, values_cl, deltas, t, near):
+    out = render_rays(sigma, values_cl, deltas, near=near, t=t)
+    return out.rendered, out.depth, out.acc
+
+
+CHANNEL_LAST = {naive_render_cl, ours_render_cl}  # rows whose values are stored (R, S, C) contiguous
+
+
 def ours_render(sigma, values_cf, deltas, t, near):
     out = render_rays(sigma, values_cf.transpose(1, 2), deltas, near=near, t=t)
     return out.rendered, out.depth, out.acc
@@ -75,13 +92,15 @@ def nerfacc_render(sigma, values_cf, deltas, t, near):
     return rendered, depth.squeeze(-1) + near, acc.squeeze(-1)
 
 
-def forward_backward(fn, sigma, values_cf, deltas, t, near, grads):
-    """Outputs and the gradients w.r.t. sigma and the values (in the stored (R, C, S) layout)."""
+def forward_backward(fn, sigma, values_cf, deltas, t, near, grads, values_cl=None):
+    """Outputs and the gradients w.r.t. sigma and the values (returned in the (R, C, S) layout). A row of
+    CHANNEL_LAST gets ``values_cl``, the same values stored (R, S, C), made before any timing."""
     s = sigma.detach().requires_grad_(True)
-    v = values_cf.detach().requires_grad_(True)
+    cl = fn in CHANNEL_LAST
+    v = (values_cl if cl else values_cf).detach().requires_grad_(True)
     outs = fn(s, v, deltas, t, near)
     torch.autograd.backward(outs, grads)
-    return outs, s.grad, v.grad
+    return outs, s.grad, (v.grad.transpose(1, 2) if cl else v.grad)
 
 
 def rel_err(x, ref) -> float:
@@ -101,6 +120,7 @@ def run_case(rows, r, s, c, repeats, device, bandwidth):
     gen = torch.Generator().manual_seed(c)
     sigma = (torch.rand(r, s, generator=gen) * 2).to(device)
     values_cf = torch.rand(r, c, s, generator=gen).to(device)  # stored (R, C, S): the render heads' layout
+    values_cl = values_cf.transpose(1, 2).contiguous()  # the same values stored (R, S, C), for the *-cl rows
     deltas = torch.full((s,), 0.5).to(device)
     t = torch.cumsum(deltas, 0) - deltas
     near = 1.0
@@ -111,7 +131,7 @@ def run_case(rows, r, s, c, repeats, device, bandwidth):
         tuple(g.double() for g in grads))
     errors = {}
     for name, fn in rows.items():
-        outs, gs, gv = forward_backward(fn, sigma, values_cf, deltas, t, near, grads)
+        outs, gs, gv = forward_backward(fn, sigma, values_cf, deltas, t, near, grads, values_cl)
         errors[name] = {
             "forward": max(rel_err(o, ref) for o, ref in zip(outs, ref_outs)),
             "grad_sigma": rel_err(gs, ref_gs),
@@ -120,7 +140,7 @@ def run_case(rows, r, s, c, repeats, device, bandwidth):
         del outs, gs, gv
     del ref_outs, ref_gs, ref_gv
 
-    fns = {name: (lambda fn=fn: forward_backward(fn, sigma, values_cf, deltas, t, near, grads))
+    fns = {name: (lambda fn=fn: forward_backward(fn, sigma, values_cf, deltas, t, near, grads, values_cl))
            for name, fn in rows.items()}
     times = timed_rows(fns, repeats, warmup=2, device=device)
     med = {name: median(ts) for name, ts in times.items()}
@@ -162,13 +182,15 @@ def main():
 
     print(machine_line(device))
     print("values stored (R, C, S) contiguous and passed as the (R, S, C) view (the render heads' layout); "
-          "sigma (R, S) contiguous")
+          "sigma (R, S) contiguous; the *-cl rows get the values stored (R, S, C) instead")
     rows = {"ours": ours_render}
     if try_import("nerfacc") is not None:
         rows["nerfacc"] = nerfacc_render
     else:
         print(skip_line("nerfacc row", "nerfacc 0.5.3"))
     rows["naive"] = naive_render
+    rows["naive-cl"] = naive_render_cl  # the naive form with the values in its own best layout
+    rows["ours-cl"] = ours_render_cl
     bandwidth = copy_bandwidth(device)
     print(f"copy bandwidth (Tensor.copy_, read + write): {bandwidth / 1e9:.1f} GB/s")
     if args.quick:
