@@ -285,3 +285,172 @@ def test_autocast_runs_in_the_features_dtype(gen):
     torch.testing.assert_close(out, ref)
     out.sum().backward()
     assert layer.weight.grad.dtype == torch.float32
+
+
+# ------------------------------------------------- gather-GEMM / segmented-sum paths (indices.blocks, bags)
+def _layer_grads(layer, x_feats, sites, bsz, shape, cot_gen):
+    out = layer(SparseTensor(x_feats, sites, shape, bsz))
+    cot = torch.randn(out.features.shape, dtype=DT, generator=cot_gen)
+    params = [p for p in (layer.weight, layer.bias) if p is not None]
+    return out, cot, torch.autograd.grad((out.features * cot).sum(), [x_feats, *params])
+
+
+@pytest.mark.parametrize(
+    "kind, kernel_size, stride, padding, dilation",
+    [
+        ("subm", 3, 1, 0, 1),
+        ("subm", (3, 1, 5), 1, 0, 1),
+        ("subm", (5, 3, 3), 1, 0, (1, 2, 2)),
+        ("subm", 1, 1, 0, 1),
+        ("strided", 3, 2, 1, 1),
+        ("strided", 3, 2, (0, 1, 1), 1),
+        ("strided", (3, 1, 1), (2, 1, 1), 0, 1),
+        ("strided", 2, 2, 0, 1),
+        ("strided", 3, 1, 1, 2),
+    ],
+)
+def test_forward_and_gradients_match_float64_dense_conv(gen, kind, kernel_size, stride, padding, dilation):
+    """Forward and the gradients of features, weight and bias equal dense conv3d's (float64), batch of 2, sites in
+    random row order, channels that differ in and out."""
+    shape, bsz = (7, 8, 9), 2
+    sites = _random_sites(bsz, shape, 0.3, gen)
+    feats = torch.randn(sites.shape[0], 3, dtype=DT, generator=gen, requires_grad=True)
+    ref_feats = feats.detach().clone().requires_grad_(True)
+    if kind == "subm":
+        layer = SubMConv3d(3, 5, kernel_size, dilation=dilation).to(DT)
+        pad = tuple(d * (k - 1) // 2 for k, d in zip(layer.kernel_size, layer.dilation))
+        kw = dict(padding=pad, dilation=layer.dilation)
+    else:
+        layer = SparseConv3d(3, 5, kernel_size, stride=stride, padding=padding, dilation=dilation).to(DT)
+        kw = dict(stride=layer.stride, padding=layer.padding, dilation=layer.dilation)
+    out, cot, grads = _layer_grads(layer, feats, sites, bsz, shape, gen)
+    dense = F.conv3d(_densify(ref_feats, sites, bsz, shape), _torch_weight(layer), layer.bias, **kw)
+    ref = _read(dense, out.indices)
+    torch.testing.assert_close(out.features, ref, rtol=1e-12, atol=1e-12)
+    ref_grads = torch.autograd.grad((ref * cot).sum(), [ref_feats, layer.weight, layer.bias])
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)
+
+
+def _brute_pairs(sites, shape, kind, kernel_size, stride, padding, dilation, out_sites=None):
+    """{(k, input row, output row)} by looping over sites and offsets in Python."""
+    rows = {tuple(s): r for r, s in enumerate(sites.tolist())}
+    out_rows = rows if out_sites is None else {tuple(s): r for r, s in enumerate(out_sites.tolist())}
+    offs = [(a, b, c) for a in range(kernel_size[0]) for b in range(kernel_size[1]) for c in range(kernel_size[2])]
+    pairs = set()
+    for (b, *o), r_out in out_rows.items():
+        for k, off in enumerate(offs):
+            if kind == "subm":
+                i = [oo + (kk - (ks - 1) // 2) * d for oo, kk, ks, d in zip(o, off, kernel_size, dilation)]
+            else:
+                i = [oo * s - p + kk * d for oo, kk, s, p, d in zip(o, off, stride, padding, dilation)]
+            r_in = rows.get((b, *i))
+            if r_in is not None:
+                pairs.add((k, r_in, r_out))
+    return pairs
+
+
+@pytest.mark.parametrize(
+    "kind, kernel_size, stride, padding, dilation",
+    [("subm", (3, 3, 3), (1, 1, 1), (0, 0, 0), (1, 1, 1)), ("subm", (3, 5, 3), (1, 1, 1), (0, 0, 0), (2, 1, 2)),
+     ("strided", (3, 3, 3), (2, 2, 2), (1, 1, 1), (1, 1, 1)), ("strided", (2, 3, 1), (2, 1, 1), (0, 1, 0), (1, 1, 1))],
+)
+def test_pairs_blocks_and_bags_are_consistent(gen, kind, kernel_size, stride, padding, dilation):
+    """The per-offset pairs equal a brute-force search; the blocks tile the pair layout in the order of in_idx;
+    each output (input) bag holds exactly the layout rows of the pairs into (out of) that row."""
+    from nsmae.ops.sparse import build_submanifold_pairs
+
+    shape, bsz = (5, 6, 7), 2
+    sites = _random_sites(bsz, shape, 0.35, gen)
+    if kind == "subm":
+        pairs = build_submanifold_pairs(sites, shape, kernel_size, dilation)
+        brute = _brute_pairs(sites, shape, kind, kernel_size, stride, padding, dilation)
+    else:
+        pairs = build_conv_pairs(sites, shape, kernel_size, stride, padding, dilation)
+        brute = _brute_pairs(sites, shape, kind, kernel_size, stride, padding, dilation, pairs.out_indices)
+    got = {(k, i, o) for k, (ii, oo) in enumerate(zip(pairs.in_idx, pairs.out_idx))
+           for i, o in zip(ii.tolist(), oo.tolist())}
+    assert got == brute and sum(t.numel() for t in pairs.in_idx) == len(brute)
+    for ii, oo in zip(pairs.in_idx, pairs.out_idx):  # one pair per row and offset, on either side
+        assert ii.unique().numel() == ii.numel() and oo.unique().numel() == oo.numel()
+
+    layout = {}  # pair-layout row -> (k, input row, output row)
+    for k, start, stop in pairs.blocks:
+        assert k != pairs.identity_offset and stop - start == pairs.in_idx[k].numel() > 0
+        for j, (i, o) in enumerate(zip(pairs.in_idx[k].tolist(), pairs.out_idx[k].tolist())):
+            layout[start + j] = (k, i, o)
+    mid = pairs.identity_offset
+    assert len(layout) == len(brute) - (pairs.num_in if mid is not None else 0)
+    assert sorted(layout) == list(range(len(layout)))
+    for bags, side, num in ((pairs.out_bags, 2, pairs.num_out), (pairs.in_bags, 1, pairs.num_in)):
+        rows, offsets = bags
+        assert offsets.shape == (num + 1,) and offsets[0] == 0 and offsets[-1] == rows.numel() == len(layout)
+        for r in range(num):
+            bag = rows[offsets[r]:offsets[r + 1]].tolist()
+            assert sorted(bag) == sorted(p for p, entry in layout.items() if entry[side] == r)
+
+
+def test_pairs_without_bags_and_repeated_workspace_use(gen):
+    """IndicePairs built by hand (no blocks / bags) get them from ensure_bags; layers of growing and shrinking sizes
+    one after the other (the reused scratch buffers) and after release_workspace give the same results."""
+    from nsmae.ops.sparse.conv import release_workspace
+    from nsmae.ops.sparse.indices import IndicePairs
+
+    sites = _random_sites(1, (5, 6, 6), 0.4, gen)
+    feats = torch.randn(sites.shape[0], 2, dtype=DT, generator=gen)
+    weight = torch.randn(3, 3, 3, 3, 2, dtype=DT, generator=gen)
+    built = build_conv_pairs(sites, (5, 6, 6), (3, 3, 3), (2, 2, 2), (1, 1, 1), (1, 1, 1))
+    bare = IndicePairs(**{f: getattr(built, f) for f in (
+        "kind", "in_indices", "out_indices", "in_shape", "out_shape", "kernel_size", "stride", "padding",
+        "dilation", "in_idx", "out_idx", "identity_offset")})
+    ref = sparse_conv(feats, weight, built)
+    torch.testing.assert_close(sparse_conv(feats, weight, bare), ref, rtol=1e-12, atol=1e-12)
+    assert bare.blocks == built.blocks
+
+    big = _random_sites(2, (6, 9, 9), 0.5, gen)
+    wide = SubMConv3d(2, 6, 3).to(DT)
+    small = SubMConv3d(2, 4, 3).to(DT)
+    xs = SparseTensor(feats, sites, (5, 6, 6), 1)
+    xb = SparseTensor(torch.randn(big.shape[0], 2, dtype=DT, generator=gen), big, (6, 9, 9), 2)
+    first = small(xs).features
+    wide(xb)
+    torch.testing.assert_close(small(xs).features, first, rtol=0, atol=0)
+    release_workspace()
+    torch.testing.assert_close(small(xs).features, first, rtol=0, atol=0)
+
+
+def test_row_order_does_not_change_the_result(gen):
+    """Permuting the input rows permutes the subm output rows and leaves the strided output (sorted sites) as is."""
+    shape = (6, 7, 8)
+    sites = _random_sites(2, shape, 0.3, gen)
+    feats = torch.randn(sites.shape[0], 3, dtype=DT, generator=gen)
+    order = torch.argsort(sites[:, 0] * 10**6 + sites[:, 1] * 10**4 + sites[:, 2] * 100 + sites[:, 3])
+    subm = SubMConv3d(3, 2, 3).to(DT)
+    down = SparseConv3d(3, 2, 3, stride=2, padding=1).to(DT)
+    a = SparseTensor(feats, sites, shape, 2)
+    b = SparseTensor(feats[order], sites[order], shape, 2)
+    torch.testing.assert_close(subm(b).features, subm(a).features[order], rtol=1e-12, atol=1e-12)
+    da, db = down(a), down(b)
+    assert torch.equal(da.indices, db.indices)
+    torch.testing.assert_close(db.features, da.features, rtol=1e-12, atol=1e-12)
+
+
+def test_isolated_sites_and_dense_grid(gen):
+    """Subm on sites with no neighbours is the centre matmul alone; on a full grid every offset has pairs."""
+    sites = torch.tensor([[0, 0, 0, 0], [0, 2, 2, 2], [1, 0, 0, 0]])
+    feats = torch.randn(3, 2, dtype=DT, generator=gen)
+    layer = SubMConv3d(2, 3, 3, bias=False).to(DT)
+    out = layer(SparseTensor(feats, sites, (3, 3, 3), 2))
+    torch.testing.assert_close(out.features, feats @ layer.weight[:, 1, 1, 1, :].t(), rtol=1e-12, atol=1e-12)
+
+    shape = (3, 4, 3)
+    full = torch.ones(1, *shape).nonzero()
+    x = torch.randn(full.shape[0], 2, dtype=DT, generator=gen, requires_grad=True)
+    out, cot, grads = _layer_grads(layer, x, full, 1, shape, gen)
+    assert len(out.indice_dict) and all(t.numel() for t in next(iter(out.indice_dict.values())).in_idx)
+    dense = F.conv3d(_densify(x, full, 1, shape), _torch_weight(layer), padding=1)
+    ref = _read(dense, full)
+    torch.testing.assert_close(out.features, ref, rtol=1e-12, atol=1e-12)
+    ref_grads = torch.autograd.grad((ref * cot).sum(), [x, layer.weight])
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-10, atol=1e-10)

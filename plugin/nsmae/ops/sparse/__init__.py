@@ -2,7 +2,8 @@
 
 See :mod:`nsmae.ops.sparse.conv` for the layers and the weight layout
 ``(out, kz, ky, kx, in)`` (spconv's), and :mod:`nsmae.ops.sparse.indices` for
-how the per-offset index pairs are built (sorted int64 keys + ``searchsorted``).
+how the per-offset index pairs are built (sorted int64 keys + ``searchsorted``) and laid out for the
+conv's gather - matmul - segmented sum.
 """
 
 from nsmae.ops.sparse.conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, sparse_conv

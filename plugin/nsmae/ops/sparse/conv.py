@@ -21,10 +21,12 @@ How it runs: the layer gets the index pairs of its geometry from
 :mod:`nsmae.ops.sparse.indices` (built once, cached in the tensor's
 ``indice_dict``), then :func:`sparse_conv` loops over the kernel offsets:
 gather the paired input rows, one matmul with that offset's (C_in, C_out)
-weight slice, ``index_add_`` into the paired output rows. The backward is
-written out (a custom autograd function) so that nothing per offset is kept
-between forward and backward: it re-gathers the input rows instead of keeping
-a gathered copy per offset alive (memory: the features and weight only). Caching:
+weight slice into that offset's rows of one (pairs, C_out) buffer; one
+segmented sum (``embedding_bag``) then adds up each output row's products, with
+no scatter-add. The backward is written out (a custom autograd function) and
+reuses the pairs the same way; nothing per offset is kept between forward and
+backward: it re-gathers the input rows instead of keeping a gathered copy per
+offset alive (memory: the features and weight only). Caching:
 
 - submanifold pairs depend only on the sites and (kernel, dilation); every
   ``SubMConv3d`` on the same sites reuses them, whatever its ``indice_key``;
@@ -42,9 +44,11 @@ matches.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from nsmae.errors import ConfigError
@@ -57,16 +61,59 @@ from nsmae.ops.sparse.indices import (
 from nsmae.ops.sparse.tensor import SparseTensor
 from nsmae.registry import MODELS
 
-__all__ = ["sparse_conv", "SubMConv3d", "SparseConv3d", "SparseInverseConv3d"]
+__all__ = ["sparse_conv", "release_workspace", "SubMConv3d", "SparseConv3d", "SparseInverseConv3d"]
+
+
+_WORKSPACE = threading.local()
+
+
+def _workspace(slot: int, numel: int, like: Tensor) -> Tensor:
+    """A flat scratch buffer of ``numel`` elements of ``like``'s dtype, reused between calls on the CPU.
+
+    The per-offset products of a layer fill a buffer of (pairs x channels), tens of MB
+    for a lidar sweep; a fresh one would be mapped anew each time (the allocator hands
+    such sizes straight to mmap) and page-faulted in, which measured ~25 ms per layer.
+    One buffer per (thread, slot, dtype) is kept and only grows (:func:`release_workspace`
+    frees them). Nothing returned to the caller is a view of it. Other devices allocate
+    (their caching allocators already reuse memory).
+    """
+    if like.device.type != "cpu":
+        return like.new_empty(numel)
+    bufs = getattr(_WORKSPACE, "bufs", None)
+    if bufs is None:
+        bufs = _WORKSPACE.bufs = {}
+    buf = bufs.get((slot, like.dtype))
+    if buf is None or buf.numel() < numel:
+        buf = bufs[(slot, like.dtype)] = torch.empty(numel, dtype=like.dtype)
+    return buf[:numel]
+
+
+def release_workspace() -> None:
+    """Free this thread's scratch buffers of :func:`sparse_conv` on the CPU (they are made again when needed)."""
+    _WORKSPACE.bufs = {}
+
+
+def _bag_sum(rows: Tensor, bags: tuple[Tensor, Tensor]) -> Tensor:
+    """(N, C): row r is the sum of ``rows[bag r]`` (zeros for an empty bag): the segmented sum of the pairs."""
+    order, offsets = bags
+    return F.embedding_bag(order, rows, offsets, mode="sum", include_last_offset=True)
 
 
 class _GatherMatmulScatter(torch.autograd.Function):
     """``out[o_k] += in[i_k] @ w[k]`` over offsets k, with a hand-written backward.
 
-    One gather, matmul and ``index_add_`` per offset, so each offset's rows are
-    still in cache when they are used (concatenating all offsets into one gather
-    and one scatter measured 1.5x slower here). Autocast is off inside: the
-    matmuls run in the features' dtype, so ``index_add_`` sees one dtype.
+    Forward: per offset, gather the paired input rows into a reused buffer (still in
+    cache for the matmul) and write their product with ``w[k]`` into rows
+    ``start:stop`` of one (pairs, C_out) buffer, the *pair layout* of
+    :attr:`IndicePairs.blocks`; then one segmented sum (``embedding_bag`` over
+    :attr:`IndicePairs.out_bags`) adds each output row's products, and a submanifold
+    centre adds ``in @ w[centre]`` in place. No scatter-add: ``index_add_`` per offset
+    measured 2-4x slower than the segmented sum. Backward, on the same pairs: per
+    offset gather the output-gradient and input rows once, ``grad w[k] = in[i_k]^T @
+    grad_out[o_k]`` and ``grad_out[o_k] @ w[k]^T`` into the pair layout, then one
+    segmented sum over :attr:`IndicePairs.in_bags` is the input gradient. Nothing per
+    offset is kept between forward and backward (memory: the features and weight
+    only). Autocast is off inside: the matmuls run in the features' dtype.
     """
 
     @staticmethod
@@ -83,16 +130,22 @@ class _GatherMatmulScatter(torch.autograd.Function):
     def _forward(ctx, features: Tensor, weight: Tensor, pairs: IndicePairs) -> Tensor:
         # features (V_in, C_in), weight (K, C_in, C_out)
         ctx.save_for_backward(features, weight)
-        ctx.pairs = pairs
+        ctx.pairs = pairs.ensure_bags()
         mid = pairs.identity_offset
+        c_in, c_out = weight.shape[1], weight.shape[2]
+        out = None
+        if pairs.blocks:
+            x_buf = _workspace(1, pairs.max_block * c_in, features)
+            prod = _workspace(0, pairs.layout_rows * c_out, features).view(-1, c_out)  # the pair layout
+            for k, start, stop in pairs.blocks:
+                n = stop - start
+                x_k = torch.index_select(features, 0, pairs.in_idx[k], out=x_buf[: n * c_in].view(n, c_in))
+                torch.mm(x_k, weight[k], out=prod[start:stop])
+            out = _bag_sum(prod, pairs.out_bags)
         if mid is not None:  # centre of a submanifold kernel: every row with itself
-            out = torch.mm(features, weight[mid])
-        else:
-            out = features.new_zeros(pairs.num_out, weight.shape[2])
-        for k, (i_idx, o_idx) in enumerate(zip(pairs.in_idx, pairs.out_idx)):
-            if k == mid or i_idx.numel() == 0:
-                continue
-            out.index_add_(0, o_idx, torch.mm(features.index_select(0, i_idx), weight[k]))
+            out = torch.mm(features, weight[mid]) if out is None else out.addmm_(features, weight[mid])
+        elif out is None:
+            out = features.new_zeros(pairs.num_out, c_out)
         return out  # (V_out, C_out)
 
     @staticmethod
@@ -103,22 +156,33 @@ class _GatherMatmulScatter(torch.autograd.Function):
         grad_out = grad_out.contiguous().to(features.dtype)
         grad_features = grad_weight = None
         mid = pairs.identity_offset
+        c_in, c_out = weight.shape[1], weight.shape[2]
         if need_weight:
             grad_weight = torch.zeros_like(weight)
-        if need_features:
-            grad_features = torch.zeros_like(features) if mid is None else torch.mm(grad_out, weight[mid].t())
-        for k, (i_idx, o_idx) in enumerate(zip(pairs.in_idx, pairs.out_idx)):
-            if k == mid:
+            if mid is not None:
+                torch.mm(features.t(), grad_out, out=grad_weight[mid])
+        if pairs.blocks and (need_features or need_weight):
+            g_buf = _workspace(2, pairs.max_block * c_out, grad_out)
+            x_buf = _workspace(1, pairs.max_block * c_in, grad_out) if need_weight else None
+            prod = _workspace(0, pairs.layout_rows * c_in, grad_out).view(-1, c_in) if need_features else None
+            w_t = weight.transpose(1, 2)  # (K, C_out, C_in)
+            for k, start, stop in pairs.blocks:
+                n = stop - start
+                g_k = torch.index_select(grad_out, 0, pairs.out_idx[k], out=g_buf[: n * c_out].view(n, c_out))
                 if need_weight:
-                    torch.mm(features.t(), grad_out, out=grad_weight[k])
-                continue
-            if i_idx.numel() == 0:
-                continue
-            g = grad_out.index_select(0, o_idx)  # (n_k, C_out)
-            if need_weight:
-                torch.mm(features.index_select(0, i_idx).t(), g, out=grad_weight[k])
+                    x_k = torch.index_select(features, 0, pairs.in_idx[k], out=x_buf[: n * c_in].view(n, c_in))
+                    torch.mm(x_k.t(), g_k, out=grad_weight[k])
+                if need_features:
+                    torch.mm(g_k, w_t[k], out=prod[start:stop])
             if need_features:
-                grad_features.index_add_(0, i_idx, torch.mm(g, weight[k].t()))
+                grad_features = _bag_sum(prod, pairs.in_bags)
+        if need_features:
+            if mid is not None:
+                w_mid = weight[mid].t()
+                grad_features = (torch.mm(grad_out, w_mid) if grad_features is None
+                                 else grad_features.addmm_(grad_out, w_mid))
+            elif grad_features is None:
+                grad_features = torch.zeros_like(features)
         return grad_features, grad_weight, None
 
 

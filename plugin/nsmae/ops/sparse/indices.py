@@ -5,13 +5,23 @@ A sparse conv with a kernel of K = kz * ky * kx offsets is, for each offset k,
 ``(in_idx[k], out_idx[k])`` pairs, once per layer geometry, from the active
 sites alone:
 
-- every site ``(b, z, y, x)`` gets an int64 linear key
-  ``((b * Z + z) * Y + y) * X + x``; keys of the input sites are sorted once,
-- a neighbour is looked up with ``torch.searchsorted`` on the sorted keys
-  (after an explicit bounds check per axis, so no lookup wraps into the next
-  row, plane or sample),
-- the loop runs over kernel offsets only (27 for a 3x3x3 kernel); each
-  iteration is vectorised over all sites.
+- submanifold: every site ``(b, z, y, x)`` gets an int64 linear key on the grid
+  padded by the kernel's reach (so a neighbour key never wraps into the next row,
+  plane or sample; no bounds checks); the keys are sorted once and the
+  neighbours through half of the offsets are found with one ``searchsorted`` per
+  kernel row ``(dz, dy)`` on them; the mirrored offsets pair the same sites the
+  other way round;
+- strided: which kernel index reaches which output coordinate is decided per
+  axis and combined by broadcasting into one (K, V) table; one sort of the
+  pairs' output keys gives the output sites;
+- everything is vectorised over sites and offsets (a handful of Python-level
+  loops over kernel rows, none over sites).
+
+Besides the per-offset pairs the builders give the *pair layout* (the pairs of
+all offsets but the submanifold centre in one sequence, offset by offset) and
+the *bags*: for each output (input) row the layout rows of its pairs, so that
+the conv adds up its per-offset products with one segmented sum instead of a
+scatter-add per offset (see :class:`IndicePairs`).
 
 Geometry, as dense ``torch.nn.functional.conv3d`` (cross-correlation) defines it,
 with ``o`` an output coordinate, ``i`` an input coordinate and ``k`` the offset
@@ -28,13 +38,14 @@ index along one axis:
   swapped (the transposed conv restricted to the strided conv's input sites).
 
 Within one offset every output row appears at most once (a site and an offset
-determine the partner), so ``index_add_`` per offset never adds twice to a row.
-The kernel offsets are flattened row-major over ``(kz, ky, kx)``, the order of
-the weight layout ``(out, kz, ky, kx, in)`` (spconv's).
+determine the partner), and so does every input row. The kernel offsets are
+flattened row-major over ``(kz, ky, kx)``, the order of the weight layout
+``(out, kz, ky, kx, in)`` (spconv's).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -127,9 +138,20 @@ class IndicePairs:
         kernel_size, stride, padding, dilation: the geometry, as triples; for
             ``inverse`` those of the strided conv it inverts.
         in_idx, out_idx: K tensors each, (n_k,) int64 rows of the input / output
-            features paired by offset k.
+            features paired by offset k. Within one offset every row appears at
+            most once on either side.
         identity_offset: for subm, the centre offset whose pairs are every row
             with itself (computed as one dense matmul); None otherwise.
+        blocks: ``(k, start, stop)`` for every offset with pairs except the
+            identity offset: the rows of the *pair layout*, in which
+            the pairs of offset k are rows ``start:stop`` in the order of ``in_idx[k]``
+            (the conv computes its per-offset products into one buffer in this layout).
+        out_bags, in_bags: ``(rows, offsets)`` int64: the pair-layout rows that each
+            output (input) row sums, as ``embedding_bag`` takes them: the bag of row r
+            is ``rows[offsets[r]:offsets[r + 1]]`` (``offsets`` has V_out + 1 (V_in + 1)
+            entries). They turn the scatter-add of the forward (the backward's input
+            gradient) into one segmented sum. Built by the pair builders; pairs made
+            without them get them from :meth:`ensure_bags`.
     """
 
     kind: str
@@ -144,6 +166,9 @@ class IndicePairs:
     in_idx: tuple[Tensor, ...]
     out_idx: tuple[Tensor, ...]
     identity_offset: int | None = None
+    blocks: tuple[tuple[int, int, int], ...] | None = None
+    out_bags: tuple[Tensor, Tensor] | None = None
+    in_bags: tuple[Tensor, Tensor] | None = None
 
     @property
     def num_in(self) -> int:
@@ -158,10 +183,38 @@ class IndicePairs:
         """Total number of (input, output) pairs over all offsets (the multiply-accumulate count / C_in C_out)."""
         return sum(int(t.numel()) for t in self.in_idx)
 
+    @property
+    def layout_rows(self) -> int:
+        """Rows of the pair layout (the pairs of all blocks); needs ``blocks``."""
+        return max((stop for _, _, stop in self.blocks), default=0)
+
+    @property
+    def max_block(self) -> int:
+        """Pairs of the largest block; needs ``blocks``."""
+        return max((stop - start for _, start, stop in self.blocks), default=0)
+
+    def ensure_bags(self) -> IndicePairs:
+        """Fill ``blocks``, ``out_bags`` and ``in_bags`` where missing (a generic sort; the builders make them)."""
+        if self.blocks is None:
+            blocks, start = [], 0
+            for k, i_idx in enumerate(self.in_idx):
+                n = int(i_idx.numel())
+                if k != self.identity_offset and n:
+                    blocks.append((k, start, start + n))
+                    start += n
+            self.blocks = tuple(blocks)
+        empty = torch.empty(0, dtype=torch.long, device=self.in_indices.device)
+        if self.out_bags is None:
+            self.out_bags = _bags(torch.cat([self.out_idx[k] for k, _, _ in self.blocks] + [empty]), self.num_out)
+        if self.in_bags is None:
+            self.in_bags = _bags(torch.cat([self.in_idx[k] for k, _, _ in self.blocks] + [empty]), self.num_in)
+        return self
+
     def inverted(self) -> IndicePairs:
         """The pairs of the inverse (transposed) conv: outputs become inputs and vice versa."""
         if self.kind != "conv":
             raise ValueError(f"only the pairs of a strided SparseConv3d can be inverted, these are {self.kind!r}")
+        self.ensure_bags()
         return IndicePairs(
             kind="inverse",
             in_indices=self.out_indices,
@@ -174,7 +227,98 @@ class IndicePairs:
             dilation=self.dilation,
             in_idx=self.out_idx,
             out_idx=self.in_idx,
+            blocks=self.blocks,
+            out_bags=self.in_bags,
+            in_bags=self.out_bags,
         )
+
+
+def _bags(rows: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
+    """CSR bags ``(order, offsets)`` of the pair-layout rows ``0 .. P-1`` by their row ``rows[p]`` (a stable sort,
+    on int32 keys where they fit: twice as fast as int64)."""
+    keys = rows.int() if num_rows < 2**31 else rows
+    order = torch.sort(keys, stable=True).indices
+    return order, _offsets(torch.bincount(rows, minlength=num_rows))
+
+
+def _offsets(counts: Tensor) -> Tensor:
+    """(N + 1,) int64 ``[0, c_0, c_0 + c_1, ...]`` of (N,) counts."""
+    offsets = counts.new_zeros(counts.shape[0] + 1, dtype=torch.long)
+    torch.cumsum(counts, 0, out=offsets[1:])
+    return offsets
+
+
+def _k_major(valid: Tensor) -> tuple[Tensor, Tensor, Tensor, list[int]]:
+    """The entries of a (K, V) bool table in k-major order: flat positions ``k * V + row``, rows and ks (P,)
+    int64 (rows increasing within a k), and the count of each k (K python ints)."""
+    num_k, v = valid.shape
+    flat = valid.reshape(-1).nonzero().squeeze(1)  # k * V + row, increasing
+    ks = torch.div(flat, v, rounding_mode="floor") if v else flat
+    return flat, flat - ks * v, ks, torch.bincount(ks, minlength=num_k).tolist()
+
+
+def _split(flat: Tensor, counts: Sequence[int]) -> tuple[Tensor, ...]:
+    return tuple(torch.split(flat, list(counts))) if counts else ()
+
+
+def _half_neighbours(sorted_keys: Tensor, kernel_size: Sequence[int], dilation: Sequence[int],
+                     padded: Sequence[int]) -> tuple[Tensor, Tensor]:
+    """Neighbours of sorted sites through the first half of a submanifold kernel's offsets (k < K / 2).
+
+    Args:
+        sorted_keys: (V,) sorted distinct keys of the sites on the padded grid ``padded`` (Z', Y', X').
+
+    Returns:
+        found (K / 2, V) bool and pos (K / 2 * V,) int64: sorted site s receives from sorted site
+        ``pos[k * V + s]`` through offset k where ``found[k, s]``.
+
+    One ``searchsorted`` per kernel row ``(dz, dy)`` instead of one per offset: the
+    sites of a row's window ``x - r dx .. x + r dx`` are the next entries after the
+    first key at or above its left end (keys of one padded grid row are consecutive
+    integers), so each x offset is one of those few candidates; the centre row's
+    left half is the entries just before the site itself.
+    """
+    v = sorted_keys.numel()
+    device = sorted_keys.device
+    kz, ky, kx = kernel_size
+    dz, dy, dx = dilation
+    rz, ry, rx = (kz - 1) // 2, (ky - 1) // 2, (kx - 1) // 2
+    half = kz * ky * kx // 2
+    found = torch.zeros(half, v, dtype=torch.bool, device=device)
+    pos = torch.zeros(half, v, dtype=torch.long, device=device)
+    rows = rz * ky + ry  # kernel rows (dz, dy) before the centre row: offsets k = row * kx + xi
+    if rows:
+        shifts = torch.tensor(
+            [((a - rz) * dz * padded[1] + (b - ry) * dy) * padded[2] - rx * dx
+             for a, b in (divmod(g, ky) for g in range(rows))],
+            device=device,
+        )
+        left = shifts[:, None] + sorted_keys[None, :]  # (rows, V): key of the window's left end
+        first = torch.searchsorted(sorted_keys, left)
+        width = (kx - 1) * dx + 1
+        cand = first[:, None, :] + torch.arange(width, device=device)[None, :, None]  # (rows, width, V)
+        t = sorted_keys.index_select(0, cand.clamp(max=v - 1).view(-1)).view_as(cand) - left[:, None, :]
+        t.masked_fill_(cand >= v, -1)  # t: x offset of the candidate from the left end
+        found3, pos3 = found[: rows * kx].view(rows, kx, v), pos[: rows * kx].view(rows, kx, v)
+        for xi in range(kx):
+            target = xi * dx  # at most `target` sites lie between the left end and the wanted one
+            hit_any, at = found3[:, xi], pos3[:, xi]
+            at.copy_(first)
+            for j in range(target + 1):
+                hit = t[:, j] == target
+                hit_any |= hit
+                if j:
+                    at.add_(hit, alpha=j)
+    site = torch.arange(v, device=device)
+    for xi in range(rx):  # the centre row, left of the site: the site `back` to the left is at most `back` before it
+        back = (rx - xi) * dx
+        k = rows * kx + xi
+        for j in range(1, min(back, v - 1) + 1):
+            earlier = site[j:] - j
+            hit = sorted_keys[j:] - sorted_keys.index_select(0, earlier) == back
+            found[k, j:] |= hit
+            pos[k, j:] += earlier * hit
+    return found, pos.view(-1)
 
 
 def build_submanifold_pairs(
@@ -191,51 +335,64 @@ def build_submanifold_pairs(
         kernel_size: odd kernel sizes ``(kz, ky, kx)``.
         dilation: ``(dz, dy, dx)``.
 
-    Only half of the offsets are searched: offset k and its mirror ``K - 1 - k``
-    (the negated displacement) pair the same sites the other way round.
+    The keys are taken on the grid padded by the kernel's reach ``d (k - 1) / 2`` on
+    every side, so a neighbour key never wraps into another row, plane or sample and
+    no bounds check is needed. Only half of the offsets are searched
+    (:func:`_half_neighbours`): offset k and its mirror ``K - 1 - k`` (the negated
+    displacement) pair the same sites the other way round.
     """
-    kernel_size = tuple(kernel_size)
+    kernel_size = tuple(int(k) for k in kernel_size)
+    dilation = tuple(int(d) for d in dilation)
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"SubMConv3d needs odd kernel sizes (a centre), got kernel_size {kernel_size}")
     device = indices.device
     v = indices.shape[0]
-    shape = torch.tensor(spatial_shape, device=device)
-    keys = linear_keys(indices, spatial_shape)
+    shape3 = tuple(int(s) for s in spatial_shape)
+    pad = tuple(d * (k - 1) // 2 for k, d in zip(kernel_size, dilation))
+    padded = tuple(s + 2 * p for s, p in zip(shape3, pad))
+    idx = indices.long()
+    keys = linear_keys(idx + torch.tensor((0, *pad), device=device), padded)
     sorted_keys, order = torch.sort(keys)
     if v > 1 and bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
-        dup = int(sorted_keys[1:][sorted_keys[1:] == sorted_keys[:-1]][0])
-        site = keys_to_indices(torch.tensor([dup], device=device), spatial_shape)[0].tolist()
+        same = (sorted_keys[1:] == sorted_keys[:-1]).nonzero()[0, 0]
+        site = idx[order[same]].tolist()
         raise ValueError(
             f"sparse conv: the active sites must be unique, but site (b, z, y, x) = {tuple(site)} appears more "
             f"than once; merge duplicate voxels before the encoder"
         )
-    offsets = kernel_offsets(kernel_size, device)
-    centre = torch.tensor([(k - 1) // 2 for k in kernel_size], device=device)
-    dil = torch.tensor(dilation, device=device)
-    num_k = offsets.shape[0]
+    num_k = math.prod(kernel_size)
     mid = num_k // 2
-    # How far one step along z / y / x moves a linear key.
-    key_step = torch.tensor([spatial_shape[1] * spatial_shape[2], spatial_shape[2], 1], device=device)
-    coords = indices[:, 1:]
-    in_idx: list[Tensor] = [torch.empty(0, dtype=torch.long, device=device)] * num_k
-    out_idx: list[Tensor] = list(in_idx)
-    for k in range(mid):
-        disp = (offsets[k] - centre) * dil  # (3,) displacement from output to input site
-        nb = coords + disp  # (V, 3)
-        inside = ((nb >= 0) & (nb < shape)).all(dim=1)
-        nb_keys = keys + int((disp * key_step).sum())
-        if v == 0:
-            continue
-        pos = torch.searchsorted(sorted_keys, nb_keys).clamp_(max=v - 1)
-        found = inside & (sorted_keys[pos] == nb_keys)
-        rows_out = found.nonzero().squeeze(1)  # sites that receive through offset k
-        rows_in = order[pos[rows_out]]  # the neighbours they receive from
-        in_idx[k], out_idx[k] = rows_in, rows_out
-        in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = rows_out, rows_in  # mirrored displacement
-    ar = torch.arange(v, device=device)
-    in_idx[mid], out_idx[mid] = ar, ar
-    shape3 = tuple(int(s) for s in spatial_shape)
-    pad = tuple(d * (k - 1) // 2 for k, d in zip(kernel_size, dilation))
+
+    empty = torch.empty(0, dtype=torch.long, device=device)
+    in_idx: list[Tensor] = [empty] * num_k
+    out_idx: list[Tensor] = [empty] * num_k
+    in_idx[mid] = out_idx[mid] = torch.arange(v, device=device)  # the centre: every row with itself
+    blocks: list[tuple[int, int, int]] = []
+    out_bags = in_bags = (empty, torch.zeros(v + 1, dtype=torch.long, device=device))  # no pairs but the centre
+    if v and mid:
+        found, pos = _half_neighbours(sorted_keys, kernel_size, dilation, padded)
+        flat, rows, ks, counts = _k_major(found)  # half pairs (receiving site, offset), k-major
+        nbrs = pos.index_select(0, flat)  # the sites they receive from
+        if not torch.equal(order, torch.arange(v, device=device)):  # sorted sites -> feature rows
+            rows, nbrs = order.index_select(0, rows), order.index_select(0, nbrs)
+        half = rows.numel()
+        # Pair layout: the half offsets k = 0 .. K/2 - 1, then their mirrors K - 1 - k in the same order, the
+        # same pairs the other way round (rows ``half + p``).
+        start = 0
+        for k, n in enumerate(counts):
+            if n:
+                stop = start + n
+                out_idx[k], in_idx[k] = rows[start:stop], nbrs[start:stop]
+                out_idx[num_k - 1 - k], in_idx[num_k - 1 - k] = nbrs[start:stop], rows[start:stop]
+                blocks.append((k, start, stop))
+                start = stop
+        blocks += [(num_k - 1 - k, half + a, half + b) for k, a, b in blocks]
+    if blocks:
+        # Output r sums its half pairs p (rows[p] == r) and the mirrors half + p of the pairs it sends
+        # (nbrs[p] == r); an input sums the same pairs with the halves swapped.
+        out_rows, out_offsets = _bags(torch.cat((rows, nbrs)), v)
+        in_rows = torch.remainder(out_rows + half, 2 * half)
+        out_bags, in_bags = (out_rows, out_offsets), (in_rows, out_offsets)
     return IndicePairs(
         kind="subm",
         in_indices=indices,
@@ -245,10 +402,13 @@ def build_submanifold_pairs(
         kernel_size=kernel_size,
         stride=(1, 1, 1),
         padding=pad,
-        dilation=tuple(dilation),
+        dilation=dilation,
         in_idx=tuple(in_idx),
         out_idx=tuple(out_idx),
         identity_offset=mid,
+        blocks=tuple(blocks),
+        out_bags=out_bags,
+        in_bags=in_bags,
     )
 
 
@@ -268,39 +428,59 @@ def build_conv_pairs(
         kernel_size, stride, padding, dilation: triples ``(z, y, x)``.
 
     The output sites are every site of the dense output that receives at least
-    one active input, sorted by linear key (so by b, then z, y, x).
+    one active input, sorted by linear key (so by b, then z, y, x). Which offsets
+    reach which output is decided per axis (``k`` values of each coordinate) and
+    combined by broadcasting into one (K, V) table; one sort of the pairs' output
+    keys gives the output sites and the output bags.
     """
+    kernel_size, stride = tuple(int(k) for k in kernel_size), tuple(int(s) for s in stride)
+    padding, dilation = tuple(int(p) for p in padding), tuple(int(d) for d in dilation)
     device = indices.device
     out_shape = conv_output_shape(spatial_shape, kernel_size, stride, padding, dilation)
-    offsets = kernel_offsets(kernel_size, device)
-    st = torch.tensor(stride, device=device)
-    pad = torch.tensor(padding, device=device)
-    dil = torch.tensor(dilation, device=device)
-    oshape = torch.tensor(out_shape, device=device)
-    coords = indices[:, 1:] + pad  # (V, 3)
-    batch = indices[:, :1]
-    rows_per_k: list[Tensor] = []
-    keys_per_k: list[Tensor] = []
-    for k in range(offsets.shape[0]):
-        num = coords - offsets[k] * dil  # (V, 3) = o * s when the input reaches output o
-        o = torch.div(num, st, rounding_mode="floor")
-        ok = ((num >= 0) & (o * st == num) & (o < oshape)).all(dim=1)
-        rows = ok.nonzero().squeeze(1)
-        rows_per_k.append(rows)
-        keys_per_k.append(linear_keys(torch.cat((batch[rows], o[rows]), dim=1), out_shape))
-    all_keys = torch.cat(keys_per_k)
-    out_keys, inverse = torch.unique(all_keys, sorted=True, return_inverse=True)
-    counts = [int(r.numel()) for r in rows_per_k]
+    v = indices.shape[0]
+    idx = indices.long()
+    num_k = math.prod(kernel_size)
+    ok_axes, o_axes = [], []
+    for a in range(3):  # (k_a, V): which kernel index along axis a reaches which output coordinate
+        num = idx[None, :, a + 1] + padding[a] - (torch.arange(kernel_size[a], device=device) * dilation[a])[:, None]
+        o = torch.div(num, stride[a], rounding_mode="floor")
+        ok_axes.append((num >= 0) & (o * stride[a] == num) & (o < out_shape[a]))
+        o_axes.append(o)
+    valid = (ok_axes[0][:, None, None, :] & ok_axes[1][None, :, None, :] & ok_axes[2][None, None, :, :]).reshape(
+        num_k, v
+    )
+    _, in_rows, ks, counts = _k_major(valid)  # pairs (input row, offset), k-major: the pair layout
+    k_zyx = kernel_offsets(kernel_size, device).index_select(0, ks)  # (P, 3)
+    out_key = idx[:, 0].index_select(0, in_rows)
+    for a in range(3):
+        out_key = out_key * out_shape[a] + o_axes[a].view(-1).index_select(0, k_zyx[:, a] * v + in_rows)
+    sorted_keys, by_out = torch.sort(out_key, stable=True)  # pair-layout rows grouped by output site
+    first = torch.ones_like(sorted_keys, dtype=torch.bool)
+    if sorted_keys.numel() > 1:
+        torch.ne(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    out_keys = torch.masked_select(sorted_keys, first)
+    group = torch.cumsum(first, 0) - 1  # output row of each sorted pair
+    out_rows = torch.empty_like(group).scatter_(0, by_out, group)
+    starts = first.nonzero().squeeze(1)
+    out_offsets = torch.cat((starts, starts.new_tensor([sorted_keys.numel()])))
+    blocks, start = [], 0
+    for k, n in enumerate(counts):
+        if n:
+            blocks.append((k, start, start + n))
+            start += n
     return IndicePairs(
         kind="conv",
         in_indices=indices,
         out_indices=keys_to_indices(out_keys, out_shape),
         in_shape=tuple(int(s) for s in spatial_shape),
         out_shape=out_shape,
-        kernel_size=tuple(kernel_size),
-        stride=tuple(stride),
-        padding=tuple(padding),
-        dilation=tuple(dilation),
-        in_idx=tuple(rows_per_k),
-        out_idx=tuple(torch.split(inverse, counts)),
+        kernel_size=kernel_size,
+        stride=stride,
+        padding=padding,
+        dilation=dilation,
+        in_idx=_split(in_rows, counts),
+        out_idx=_split(out_rows, counts),
+        blocks=tuple(blocks),
+        out_bags=(by_out, out_offsets),
+        in_bags=_bags(in_rows, v),
     )

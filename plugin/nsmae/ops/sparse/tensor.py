@@ -115,13 +115,12 @@ class SparseTensor:
     def dense(self) -> Tensor:
         """The dense grid (B, C, Z, Y, X), zeros at inactive sites; differentiable in the features."""
         z, y, x = self.spatial_shape
-        b = self.batch_size
         c = self.features.shape[1]
         idx = self.indices
-        key = ((idx[:, 0] * z + idx[:, 1]) * y + idx[:, 2]) * x + idx[:, 3]
-        flat = self.features.new_zeros(b * z * y * x, c)
-        flat = flat.index_put((key,), self.features)  # out of place: keeps autograd simple
-        return flat.view(b, z, y, x, c).permute(0, 4, 1, 2, 3).contiguous()  # (B, C, Z, Y, X)
+        grid = self.features.new_zeros(self.batch_size, c, z * y * x)
+        # Written in place in the (B, C, Z, Y, X) layout: no transposing copy of the whole grid.
+        grid[idx[:, 0], :, (idx[:, 1] * y + idx[:, 2]) * x + idx[:, 3]] = self.features
+        return grid.view(self.batch_size, c, z, y, x)
 
     def __repr__(self) -> str:
         return (
