@@ -23,6 +23,18 @@ def add_device_json_args(parser: argparse.ArgumentParser, default_device: str = 
     parser.add_argument("--json", metavar="FILE", help="also write the results to this JSON file")
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def sync(device) -> None:
     """Wait for the device's queued kernels (a no-op on the CPU), so that a wall-clock reading means something."""
     if torch.device(device).type == "cuda":

@@ -35,12 +35,12 @@ import contextlib
 import copy
 import importlib
 import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
+from _common import cpu_name, sync
 from torch import nn
 
 INSTALL_HINT = "make bench-anchors"
@@ -67,17 +67,6 @@ def versions() -> str:
     return ", ".join(out)
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine_line(device="cpu", anchors: bool = True) -> str:
     """One line: CPU (and GPU), cores, torch, threads, load average (and the anchor libraries' versions)."""
     device = torch.device(device)
@@ -85,11 +74,6 @@ def machine_line(device="cpu", anchors: bool = True) -> str:
     return (f"machine: {cpu_name()}, {os.cpu_count()} cores{gpu} | torch {torch.__version__} | "
             f"threads {torch.get_num_threads()} | load average "
             f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}" + (f" | {versions()}" if anchors else ""))
-
-
-def _sync(device) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def interleaved_times(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1,
@@ -103,10 +87,10 @@ def interleaved_times(fns: dict[str, Callable[[], object]], repeats: int, warmup
     times: dict[str, list[float]] = {name: [] for name in names}
     for rep in range(repeats):
         for name in names[rep % len(names):] + names[:rep % len(names)]:
-            _sync(device)
+            sync(device)
             t0 = time.perf_counter()
             fns[name]()
-            _sync(device)
+            sync(device)
             times[name].append(time.perf_counter() - t0)
     return times
 
@@ -281,9 +265,9 @@ def copy_bandwidth(device="cpu", nbytes: int = 256 << 20, repeats: int = 7) -> f
     dst.copy_(src)
     best = float("inf")
     for _ in range(repeats):
-        _sync(device)
+        sync(device)
         t0 = time.perf_counter()
         dst.copy_(src)
-        _sync(device)
+        sync(device)
         best = min(best, time.perf_counter() - t0)
     return 2 * nbytes / best

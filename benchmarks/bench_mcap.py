@@ -38,14 +38,9 @@ def _machine() -> str:
         mv = version("mcap")
     except Exception:  # importlib metadata absent for a vendored copy
         mv = getattr(mcap, "__version__", "?")
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        if names:
-            cpu = names[0]
-    except OSError:
-        pass
+    from _common import cpu_name
+
+    cpu = cpu_name()
     return (f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, numpy {np.__version__}, "
             f"mcap {mv}")
 

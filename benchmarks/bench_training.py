@@ -313,9 +313,9 @@ def _cpu_has_bf16() -> bool:
 
 
 def _write_json(path: Path, rows: list) -> None:
-    from nsmae.fileio import atomic_write_text
+    from nsmae.fileio import atomic_write_json
 
-    atomic_write_text(path, json.dumps(rows, indent=2))
+    atomic_write_json(path, rows, indent=2)
 
 
 if __name__ == "__main__":

@@ -154,19 +154,6 @@ def _mcap_count(path: Path, options: dict) -> tuple[int, int]:
     return len(ds), ds.num_sweeps_total - len(ds)
 
 
-def _plain(obj):
-    """``obj`` as JSON values (a config's tuples and arrays as lists)."""
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if hasattr(obj, "tolist"):  # numpy arrays and scalars
-        return obj.tolist()
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    return obj
-
-
 def dataset_options(config: str | Path, key: str = "mcap_topics") -> dict:
     """The McapDataset arguments at ``key`` (dotted) of a Python config: an ``mcap_topics`` dict, or a
     ``ShardedDataset`` dataset dict (its ``mcap``)."""
@@ -226,7 +213,7 @@ def shard_mcap(folder: str | Path, out: str | Path, lidar_topic: str | None = No
             "/", "-")
         e["frames"], e["skipped"] = _mcap_count(p, options)
     manifest = {"version": MANIFEST_VERSION, "kind": "mcap", "created": time.strftime("%Y-%m-%d %H:%M:%S"),
-                "source": str(folder), "mcap_options": _plain(options), "selection": selection,
+                "source": str(folder), "mcap_options": options, "selection": selection,
                 "selection_sha256": selection_digest(selection), "frames": sum(e["frames"] for e in entries),
                 "shards": entries}
     atomic_write_json(out, manifest)

@@ -30,6 +30,34 @@ def data_tool():
 
 
 @pytest.fixture(scope="session")
+def scene_copy_shards(synthetic_root, data_tool):
+    """``scene_copy_shards(out, scenes, frames_per_shard) -> manifest``: an info file of ``scenes`` copies of the
+    synthetic fixture's train scene (new tokens ``<token>_c<copy>``, the same sensor files) written to
+    ``out/infos_all.json`` and sharded there with data_tools/shard.py."""
+    import copy
+    import json
+
+    from nsmae.datasets.infos import load_infos
+
+    def _make(out: Path, scenes: int, frames_per_shard: int) -> Path:
+        src = load_infos(synthetic_root / "infos_train.json")
+        data = []
+        for c in range(scenes):
+            for s in src["data_list"]:
+                s = copy.deepcopy(s)
+                s["sample_idx"], s["token"], s["scene_token"] = len(data), f"{s['token']}_c{c}", f"scene_c{c}"
+                data.append(s)
+        out.mkdir(parents=True, exist_ok=True)
+        info = out / "infos_all.json"
+        info.write_text(json.dumps({"metainfo": src["metainfo"], "data_list": data}))
+        data_tool("shard").shard_infos(info, out / "shards", frames_per_shard, data_root=synthetic_root,
+                                       progress=False)
+        return out / "shards" / "manifest.json"
+
+    return _make
+
+
+@pytest.fixture(scope="session")
 def synthetic_root(tmp_path_factory) -> Path:
     """A tiny generated dataset (2 scenes x 2 keyframes, 2 cameras, no sweeps): train = scene 0, val = scene 1."""
     from nsmae.datasets.synthetic import SyntheticConfig, generate_dataset

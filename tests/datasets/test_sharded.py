@@ -1,16 +1,13 @@
 """ShardedDataset: frames of many shards, split across ranks and workers with none read twice, ordered by
 (seed, epoch) shard by shard, resumable mid-epoch, with a bounded number of parsed shards per process."""
 
-import copy
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from torch.utils.data import DataLoader
 
 from nsmae.datasets import ShardedDataset
-from nsmae.datasets.infos import load_infos
 from nsmae.errors import DataError
 from nsmae.runner.data import ResumableDistributedSampler
 
@@ -19,35 +16,14 @@ def _tokens(batch):
     return [s["sample_token"] for s in batch]
 
 
-def make_shards(tool, synthetic_root: Path, out: Path, scenes: int, frames_per_shard: int) -> Path:
-    """An info file of ``scenes`` copies of the fixture's first scene (new tokens, the same sensor files), sharded
-    with data_tools/shard.py; returns the manifest."""
-    src = load_infos(synthetic_root / "infos_train.json")
-    data = []
-    for c in range(scenes):
-        for s in src["data_list"]:
-            s = copy.deepcopy(s)
-            s["sample_idx"], s["token"], s["scene_token"] = len(data), f"{s['token']}_c{c}", f"scene_c{c}"
-            data.append(s)
-    out.mkdir(parents=True, exist_ok=True)
-    info = out / "infos_all.json"
-    info.write_text(json.dumps({"metainfo": src["metainfo"], "data_list": data}))
-    tool.shard_infos(info, out / "shards", frames_per_shard, data_root=synthetic_root, progress=False)
-    return out / "shards" / "manifest.json"
-
-
 @pytest.fixture(scope="module")
-def manifest(synthetic_root, tmp_path_factory, data_tool):
+def manifest(tmp_path_factory, scene_copy_shards):
     # 12 scenes of 2 frames, 2 frames a shard: 12 shards, 24 frames.
-    return make_shards(data_tool("shard"), synthetic_root, tmp_path_factory.mktemp("sharded"), scenes=12,
-                       frames_per_shard=2)
+    return scene_copy_shards(tmp_path_factory.mktemp("sharded"), scenes=12, frames_per_shard=2)
 
 
 def _sampler(ds, rank, world, seed=3, epoch=0):
-    s = ResumableDistributedSampler(ds, shuffle=True, seed=seed)
-    s.num_replicas, s.rank = world, rank
-    s.num_samples = -(-len(ds) // world)
-    s.total_size = s.num_samples * world
+    s = ResumableDistributedSampler(ds, shuffle=True, seed=seed, num_replicas=world, rank=rank)
     s.set_epoch(epoch)
     return s
 

@@ -59,10 +59,7 @@ def manifest(tmp_path_factory, data_tool) -> Path:
 
 
 def _sampler(ds, rank, world, seed=3, epoch=0):
-    s = ResumableDistributedSampler(ds, shuffle=True, seed=seed)
-    s.num_replicas, s.rank = world, rank
-    s.num_samples = -(-len(ds) // world)
-    s.total_size = s.num_samples * world
+    s = ResumableDistributedSampler(ds, shuffle=True, seed=seed, num_replicas=world, rank=rank)
     s.set_epoch(epoch)
     return s
 

@@ -1,7 +1,6 @@
 """A run on a ShardedDataset, killed mid-epoch (SIGKILL) and resumed with ``--resume``, trains on exactly the frames
 of the run that was never killed, in the same order: none repeated, none skipped (two dataloader workers)."""
 
-import copy
 import json
 from pathlib import Path
 
@@ -71,19 +70,10 @@ def _records(log: Path) -> list[tuple[int, list[str]]]:
     return [tuple(json.loads(line)) for line in log.read_text().splitlines()]
 
 
-def test_killed_mid_epoch_and_resumed_trains_on_the_same_frames(tmp_path, synthetic_root, data_tool, run_cli):
+def test_killed_mid_epoch_and_resumed_trains_on_the_same_frames(tmp_path, scene_copy_shards, run_cli):
     # 8 copies of the fixture's train scene (2 frames each, new tokens): 16 frames in 8 shards of 2.
-    src = load_infos(synthetic_root / "infos_train.json")
-    data = []
-    for c in range(8):
-        for s in src["data_list"]:
-            s = copy.deepcopy(s)
-            s["sample_idx"], s["token"], s["scene_token"] = len(data), f"{s['token']}_c{c}", f"scene_c{c}"
-            data.append(s)
-    (tmp_path / "infos_all.json").write_text(json.dumps({"metainfo": src["metainfo"], "data_list": data}))
-    data_tool("shard").shard_infos(tmp_path / "infos_all.json", tmp_path / "shards", 2, data_root=synthetic_root,
-                                   progress=False)
-    manifest = tmp_path / "shards" / "manifest.json"
+    manifest = scene_copy_shards(tmp_path, scenes=8, frames_per_shard=2)
+    data = load_infos(tmp_path / "infos_all.json")["data_list"]
     (tmp_path / "frame_recorder.py").write_text(RECORDER)
 
     ref_log, killed_log = tmp_path / "ref.jsonl", tmp_path / "killed.jsonl"

@@ -41,11 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from nsmae.datasets.mcap.dataset import CameraConfig, LidarConfig, McapDataset
+from nsmae.datasets.mcap.dataset import CameraConfig, LidarConfig, McapDataset, mcap_metainfo
 from nsmae.datasets.multimodal import MultiModalDataset
 from nsmae.errors import ConfigError, DataError
 from nsmae.registry import DATASETS
-from nsmae.structures import CLASSES, MAP_LAYERS, Geometry
+from nsmae.structures import CLASSES, Geometry
 
 __all__ = ["ShardedDataset", "check_mcap_options", "mcap_selection", "selection_digest"]
 
@@ -219,11 +219,7 @@ class ShardedDataset:
         self._kwargs = dict(options, pipeline=pipeline, geometry=geometry, test_mode=True)
         self.test_mode = True
         self.classes = tuple(CLASSES)
-        lidar = LidarConfig.parse(options["lidar"])  # McapDataset's metainfo, from the options (no file opened)
-        self.metainfo = {"version": "1.0", "dataset": "mcap", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
-                         "point_features": list(lidar.features) + (["time_lag"] if lidar.time_lag else []),
-                         "intensity_range": list(lidar.intensity_range),
-                         "cameras": [str(n) for n in (options.get("cameras") or {})], "split": "mcap"}
+        self.metainfo = mcap_metainfo(LidarConfig.parse(options["lidar"]), list(options.get("cameras") or {}))
 
     def __len__(self) -> int:
         return int(self.offsets[-1])

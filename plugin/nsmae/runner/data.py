@@ -31,12 +31,14 @@ class ResumableDistributedSampler(DistributedSampler):
     Shuffling depends only on ``(seed, epoch)``, so the permutation of a resumed
     epoch is the one the killed run used; ``set_start(k)`` skips this rank's
     first ``k`` indices (the samples already trained on). In one process it is
-    a plain seeded shuffle (``num_replicas=1``).
+    a plain seeded shuffle (``num_replicas=1``). ``num_replicas`` / ``rank``
+    default to the process group's (pass them to split without one).
     """
 
-    def __init__(self, dataset: Dataset, shuffle: bool = True, seed: int = 0, drop_last: bool = False):
-        super().__init__(dataset, num_replicas=get_world_size(), rank=get_rank(), shuffle=shuffle, seed=seed,
-                         drop_last=drop_last)
+    def __init__(self, dataset: Dataset, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+                 num_replicas: int | None = None, rank: int | None = None):
+        super().__init__(dataset, num_replicas=get_world_size() if num_replicas is None else num_replicas,
+                         rank=get_rank() if rank is None else rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
         self.start = 0
 
     def set_start(self, start: int) -> None:

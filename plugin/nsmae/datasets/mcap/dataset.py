@@ -65,7 +65,7 @@ from nsmae.pipelines import Compose
 from nsmae.registry import DATASETS
 from nsmae.structures import CLASSES, MAP_LAYERS, Geometry, camera_block, geometry_context, pose_block
 
-__all__ = ["McapDataset", "LidarConfig", "CameraConfig", "DEFAULT_FIELDS"]
+__all__ = ["McapDataset", "LidarConfig", "CameraConfig", "DEFAULT_FIELDS", "mcap_metainfo"]
 
 logger = logging.getLogger(__name__)
 
@@ -286,6 +286,18 @@ def _image_size(msg) -> tuple[int, int] | None:
     return None
 
 
+def point_features(lidar: LidarConfig) -> list[str]:
+    """The point columns an McapDataset with this lidar config gives (``time_lag`` last with ``lidar.time_lag``)."""
+    return list(lidar.features) + (["time_lag"] if lidar.time_lag else [])
+
+
+def mcap_metainfo(lidar: LidarConfig, cameras: Sequence[str]) -> dict:
+    """An McapDataset's ``metainfo`` from its lidar config and camera names (no file needed)."""
+    return {"version": "1.0", "dataset": "mcap", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
+            "point_features": point_features(lidar), "intensity_range": list(lidar.intensity_range),
+            "cameras": [str(c) for c in cameras], "split": "mcap"}
+
+
 @DATASETS.register_module()
 class McapDataset(Dataset):
     """Samples of MCAP files (ROS 1, ROS 2 or Foxglove schemas) through a TRANSFORMS pipeline.
@@ -382,11 +394,7 @@ class McapDataset(Dataset):
         self._select()
         self._check_frames()
         self._check_cameras()
-        self.metainfo = {
-            "version": "1.0", "dataset": "mcap", "classes": list(CLASSES), "map_layers": list(MAP_LAYERS),
-            "point_features": self.point_features, "intensity_range": list(self.lidar.intensity_range),
-            "cameras": list(self.cam_names), "split": "mcap",
-        }
+        self.metainfo = mcap_metainfo(self.lidar, self.cam_names)
         ctx = geometry_context(geometry, "McapDataset")
         self.geometry = ctx.get("geometry")
         self.pipeline = Compose(pipeline or [], context=ctx)
@@ -395,7 +403,7 @@ class McapDataset(Dataset):
     @property
     def point_features(self) -> list[str]:
         """Output point columns (``time_lag`` last with ``lidar.time_lag``)."""
-        return list(self.lidar.features) + (["time_lag"] if self.lidar.time_lag else [])
+        return point_features(self.lidar)
 
     def _select(self) -> None:
         rows_file, rows_rank, rows_cam, rows_info = [], [], [], []
