@@ -69,6 +69,9 @@ object_head = dict(
     common_heads=dict(reg=(2, 2), height=(1, 2), dim=(3, 2), rot=(2, 2), vel=(2, 2), dir=(2, 2)),
     share_conv_channel=64,
     head_conv=32,
+    # One hidden conv per task shared by its seven outputs instead of a branch each (7x fewer FLOPs there):
+    # the separate branches were a quarter of a training step (docs/benchmarks.md, "Training step cost").
+    shared_branches=True,
     out_size_factor=out_size_factor,
     train_cfg=dict(gaussian_overlap=0.1, min_radius=2, max_objs=500,
                    code_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]),
@@ -76,5 +79,7 @@ object_head = dict(
                   nms_thr=0.2),
 )
 # BEV map segmentation of the six layers on the geometry's map grid (the tiny range at 0.5 m; BEVFusion: +-50 m).
-map_head = dict(type="BEVSegHead", in_channels=128, channels=64, num_convs=2, loss="focal")
+# Its convs run on the 1 m decoder map and their output is resampled to the 0.5 m map grid (conv_first): 4x
+# fewer FLOPs than BEVFusion's resample-then-convolve, which was a fifth of a training step.
+map_head = dict(type="BEVSegHead", in_channels=128, channels=64, num_convs=2, loss="focal", conv_first=True)
 model = dict(type="BEVFusion", embedding=embedding, decoder=decoder, heads=dict(object=object_head, map=map_head))

@@ -82,11 +82,13 @@ def project_to_images(xyz: np.ndarray, lidar2img: np.ndarray, img_aug_matrix: np
         inv = np.linalg.inv(np.asarray(lidar_aug_matrix, dtype=np.float64))
         p = p @ inv[:3, :3].T + inv[:3, 3]
     l2i = np.asarray(lidar2img, dtype=np.float64)  # (N, 4, 4)
-    cam = np.einsum("nij,pj->npi", l2i[:, :3, :3], p) + l2i[:, None, :3, 3]  # (N, P, 3)
+    # matmul, not einsum: numpy's einsum runs these contractions without BLAS, 10x slower (the data pipeline's
+    # largest cost at 24k points x 6 cameras)
+    cam = np.matmul(p, l2i[:, :3, :3].transpose(0, 2, 1)) + l2i[:, None, :3, 3]  # (N, P, 3)
     d = cam[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = cam[..., :2] / d[..., None]
     if img_aug_matrix is not None:
         a = np.asarray(img_aug_matrix, dtype=np.float64)  # (N, 4, 4) acting on (u, v, d, 1)
-        uv = np.einsum("nij,npj->npi", a[:, :2, :2], uv) + a[:, None, :2, 2] * d[..., None] + a[:, None, :2, 3]
+        uv = np.matmul(uv, a[:, :2, :2].transpose(0, 2, 1)) + a[:, None, :2, 2] * d[..., None] + a[:, None, :2, 3]
     return np.concatenate([uv, d[..., None]], axis=-1)

@@ -1,5 +1,7 @@
 """BEV map segmentation head (BEVFusion's ``BEVSegmentationHead``): resample, convolve, one logit per layer.
 
+(``conv_first=True``: convolve on the input grid, then resample, then the 1x1 classifier.)
+
 The fused BEV features cover the detector's grid (``input_range``); the map classes are scored on
 their own grid (BEVFusion: [-50, 50] m x [-50, 50] m at 0.5 m = 200 x 200). The head resamples the
 features onto the centres of the output cells with ``grid_sample`` (bilinear, zeros outside the input
@@ -61,6 +63,10 @@ class BEVSegHead(nn.Module):
         alpha, gamma: focal loss parameters.
         norm_cfg: norm of the conv layers (:func:`nsmae.models.layers.build_norm`; mmdet3d's BN, eps 1e-3,
             momentum 0.01, by default; None: no norm).
+        conv_first: run the conv layers on the input map and resample their output onto the map grid (then the
+            1x1 classifier), instead of BEVFusion's resample-then-convolve. Where the map grid is finer than the
+            input (the tiny configs: 0.5 m from 1 m) the convs then cost (input cells / map cells) of the
+            default: 4x fewer FLOPs there, and a quarter of the resampled channels' backward.
     """
 
     def __init__(
@@ -75,6 +81,7 @@ class BEVSegHead(nn.Module):
         alpha: float = 0.25,
         gamma: float = 2.0,
         norm_cfg: Mapping | None = BN2D_MMDET3D,
+        conv_first: bool = False,
     ):
         super().__init__()
         if loss not in ("focal", "bce"):
@@ -86,6 +93,7 @@ class BEVSegHead(nn.Module):
         self.resolution = geometry.map_resolution
         self.grid_size = geometry.map_shape  # (Y, X)
         self.map_classes = tuple(map_classes)
+        self.conv_first = bool(conv_first)
         self.loss_type, self.loss_weight, self.alpha, self.gamma = loss, float(loss_weight), float(alpha), float(gamma)
         layers: list[nn.Module] = []
         c = self.in_channels
@@ -111,6 +119,9 @@ class BEVSegHead(nn.Module):
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(f"BEVSegHead: expected a (B, {self.in_channels}, Y, X) BEV map, got {tuple(x.shape)}")
         grid = self.sample_grid.to(x.dtype).unsqueeze(0).expand(x.shape[0], -1, -1, -1)
+        if self.conv_first:
+            x = F.grid_sample(self.convs(x), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            return self.classifier(x)
         x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         return self.classifier(self.convs(x))
 

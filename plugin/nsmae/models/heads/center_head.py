@@ -85,16 +85,34 @@ class SeparateHead(nn.Module):
         init_bias: initial bias of the ``heatmap`` branch's last conv (-2.19: a prior probability of 0.1).
         norm_cfg: norm of the hidden layers (:func:`nsmae.models.layers.build_norm`; mmdet3d's BN, eps 1e-3,
             momentum 0.01, by default; None: no norm, the convs get a bias).
+        shared: one stack of hidden layers (``trunk``, ``num_conv - 1`` conv-BN-ReLU, the same for every head)
+            shared by all the outputs, each with its own final conv (``{name}.0``), instead of a branch per
+            output. With 7 outputs this is 7x fewer hidden-layer FLOPs at the same ``head_conv``: the separate
+            branches were a quarter of a tiny CPU training step (docs/benchmarks.md, "Training step cost").
     """
 
     def __init__(self, in_channels: int, heads: Mapping[str, tuple[int, int]], head_conv: int = 64,
-                 final_kernel: int = 3, init_bias: float = -2.19, norm_cfg: Mapping | None = BN2D_MMDET3D):
+                 final_kernel: int = 3, init_bias: float = -2.19, norm_cfg: Mapping | None = BN2D_MMDET3D,
+                 shared: bool = False):
         super().__init__()
         self.heads = dict(heads)
+        self.shared = bool(shared)
+        trunk_in = in_channels
+        if self.shared:
+            depths = {num_conv for _, num_conv in self.heads.values()}
+            if len(depths) != 1:
+                raise ConfigError(f"CenterHead(shared_branches=True): every output needs the same num_conv (one "
+                                  f"shared trunk), got {{name: (channels, num_conv)}} = {self.heads}")
+            layers = []
+            for _ in range(depths.pop() - 1):
+                layers.append(ConvModule(trunk_in, head_conv, final_kernel, padding=final_kernel // 2,
+                                         norm_cfg=norm_cfg, act_cfg=RELU_INPLACE, where="CenterHead.trunk"))
+                trunk_in = head_conv
+            self.trunk = nn.Sequential(*layers)
         for name, (out_channels, num_conv) in self.heads.items():
             layers: list[nn.Module] = []
-            c_in = in_channels
-            for _ in range(num_conv - 1):
+            c_in = trunk_in
+            for _ in range(0 if self.shared else num_conv - 1):
                 layers.append(ConvModule(c_in, head_conv, final_kernel, padding=final_kernel // 2, norm_cfg=norm_cfg,
                                          act_cfg=RELU_INPLACE, where=f"CenterHead.{name}"))
                 c_in = head_conv
@@ -109,7 +127,16 @@ class SeparateHead(nn.Module):
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """(B, C, Y, X) -> ``{name: (B, out_channels, Y, X)}``."""
-        return {name: getattr(self, name)(x) for name in self.heads}
+        if not self.shared:
+            return {name: getattr(self, name)(x) for name in self.heads}
+        # The final convs all read the trunk's output: one conv with their weights stacked along the output
+        # channels is the same sum, in one kernel call instead of one per output (a 2-channel conv's backward
+        # costs as much as a 32-channel one's on the CPU).
+        x = self.trunk(x)
+        last = [getattr(self, name)[-1] for name in self.heads]
+        y = F.conv2d(x, torch.cat([m.weight for m in last]), torch.cat([m.bias for m in last]),
+                     padding=last[0].padding)
+        return dict(zip(self.heads, y.split([m.out_channels for m in last], dim=1)))
 
 
 def _loss_cfg(cfg: Mapping | None, kind: str, defaults: Mapping[str, float]) -> dict:
@@ -170,6 +197,9 @@ class CenterHead(nn.Module):
         norm_cfg: norm of the shared and hidden convs (:func:`nsmae.models.layers.build_norm`; mmdet3d's head
             default BatchNorm2d, eps 1e-5, momentum 0.1; None: no norm).
         init_bias: initial heatmap logit (-2.19).
+        shared_branches: per task, one hidden stack shared by the heatmap and every regression output, each
+            output with its own final conv (:class:`SeparateHead` ``shared``), instead of CenterPoint's separate
+            branch per output (the default, mmdet3d's layout and weight names).
     """
 
     def __init__(self, in_channels: int | Sequence[int], tasks: Sequence[Mapping],
@@ -180,7 +210,7 @@ class CenterHead(nn.Module):
                  train_cfg: Mapping | None = None, test_cfg: Mapping | None = None,
                  loss_cls: Mapping | None = None, loss_bbox: Mapping | None = None,
                  norm_cfg: Mapping | None = BN2D_TORCH, init_bias: float = -2.19,
-                 loss_dir: Mapping | None = None, dir_offset: float = math.pi / 4):
+                 loss_dir: Mapping | None = None, dir_offset: float = math.pi / 4, shared_branches: bool = False):
         super().__init__()
         if isinstance(in_channels, Sequence):
             if len(in_channels) != 1:
@@ -233,7 +263,7 @@ class CenterHead(nn.Module):
             task_heads = {k: tuple(v) for k, v in heads.items()}
             task_heads["heatmap"] = (len(names), num_heatmap_convs)
             self.task_heads.append(SeparateHead(share_conv_channel, task_heads, head_conv, final_kernel, init_bias,
-                                                norm_cfg))
+                                                norm_cfg, shared=shared_branches))
 
     # ------------------------------------------------------------------ config checks
     def _init_tasks(self, tasks: Sequence[Mapping]) -> None:
