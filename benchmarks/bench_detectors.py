@@ -96,6 +96,21 @@ _COLUMNS = (("mAP", "mAP"), ("NDS", "NDS"), ("car AP", "car_AP"), ("ped AP", "pe
             ("car AOE", "car_orient_err"), ("car AOE (period pi)", "car_orient_err_pi"), ("map mIoU", "mIoU"))
 
 
+def _wall_s(work: Path) -> float | None:
+    """Training wall time summed over every segment of a run, killed ones included: each ``*.log.json`` spans
+    from the start its name records (``YYYYmmdd_HHMMSS``, local time) to its last write (its mtime)."""
+    import datetime
+
+    total, n = 0.0, 0
+    for f in sorted(work.glob("*.log.json")):
+        try:
+            start = datetime.datetime.strptime(f.name.split(".")[0], "%Y%m%d_%H%M%S").timestamp()
+        except ValueError:
+            continue
+        total, n = total + max(0.0, f.stat().st_mtime - start), n + 1
+    return total if n else None
+
+
 def tiny(iters: int | None, data: str, names: list[str] | None, options: list[str], work_root: str) -> None:
     """Train each tiny detector from scratch on ``data`` (resumable: a finished run in ``work_root`` is read
     back, a killed one resumes) and print its metrics, wall time and whether it converged."""
@@ -129,7 +144,9 @@ def tiny(iters: int | None, data: str, names: list[str] | None, options: list[st
         else:
             t0 = time.perf_counter()
             metrics = Runner(cfg).train(resume="auto" if (work / "latest.pth").is_file() else None)
-            res = {"metrics": metrics, "wall_s": time.perf_counter() - t0}
+            # a resumed run's wall time is every segment's, not the last one's
+            res = {"metrics": metrics, "wall_s": _wall_s(work) or time.perf_counter() - t0,
+                   "segments": len(list(work.glob("*.log.json")))}
             done.write_text(json.dumps(res, indent=1))
         val = read_log_json(work).get("val", {})
         hist = val.get("mAP") or val.get("val/mAP") or []

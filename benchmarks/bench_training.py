@@ -19,6 +19,9 @@ Cases (side by side in one run, same machine):
 - ``paper``: NS-MAE pre-training of the paper's BEVFusion (Swin-T, 6 x 256 x 704, 0.075 m voxels, 9 sweeps) and
   the fine-tuning of the same detector with TransFusion head, on the real nuScenes keyframe of
   ``../shared/data`` (converted as ``bench_paper_configs.py`` does), batch 1 (the paper: 4 per GPU);
+- ``design``: the tiny detectors' fine-tuning step with today's heads beside the previous design (CenterPoint's
+  separate branch per output, BEVFusion's resample-then-convolve map head; ``shared_branches`` /
+  ``conv_first`` off), each pair in one run: the ratio is what the head redesign saves;
 - ``knobs``: the paper-size pre-training step with each knob a user has at that size, one at a time, then all
   together: mixed precision (``amp=dict(enabled=True, dtype='bfloat16')``; ``--amp fp16`` on CUDA adds the
   float16 + grad-scaler row), activation checkpointing of the Swin-T camera backbone
@@ -67,6 +70,19 @@ CASES = {
         ("pre-train", "NS-MAE BEVFusion Swin-T 256x704", PAPER_PRETRAIN, {}),
         ("fine-tune", "BEVFusion Swin-T 256x704 9 sweeps",
          "configs/bevfusion/bevfusion-swint_9sweeps-256x704_20e_nuscenes.py", {}),
+    ],
+    # The tiny detectors' fine-tuning step against the previous design of their heads, side by side: CenterPoint's
+    # separate branch per output (7 per task) and BEVFusion's resample-then-convolve map head.
+    "design": [
+        ("fine-tune", "tiny BEVFusion (camera + lidar)", "configs/bevfusion/bevfusion-tiny_synthetic.py", {}),
+        ("previous", "tiny BEVFusion (camera + lidar)", "configs/bevfusion/bevfusion-tiny_synthetic.py",
+         {"model.heads.object.shared_branches": False, "model.heads.map.conv_first": False}),
+        ("fine-tune", "tiny CenterPoint (pillars)", "configs/centerpoint/centerpoint-pillar-tiny_synthetic.py", {}),
+        ("previous", "tiny CenterPoint (pillars)", "configs/centerpoint/centerpoint-pillar-tiny_synthetic.py",
+         {"model.heads.object.shared_branches": False}),
+        ("fine-tune", "tiny BEVDet (camera)", "configs/bevdet/bevdet-tiny_synthetic.py", {}),
+        ("previous", "tiny BEVDet (camera)", "configs/bevdet/bevdet-tiny_synthetic.py",
+         {"model.heads.object.shared_branches": False}),
     ],
     # The paper-size pre-training step, one knob at a time (the first row is the baseline of the ratios).
     "knobs": [
@@ -168,7 +184,7 @@ def child(spec: dict) -> dict:
         runner.train()
         for key, value in overrides.items():  # new keys were allowed: check that each knob reached its module
             attr = key.rsplit(".", 1)[-1]
-            if attr in ("with_cp", "ray_subsample") and not any(
+            if attr in ("with_cp", "ray_subsample", "shared_branches", "conv_first") and not any(
                     getattr(m, attr, None) == value for m in runner.model.modules()):
                 raise SystemExit(f"bench_training: {key}={value!r} reached no module of the model")
         batch = int(cfg.train_dataloader.batch_size)
@@ -228,7 +244,7 @@ def main(argv=None) -> int:
         args.sizes = [s for s in args.sizes if s not in ("paper", "knobs")]
     tmp = tempfile.TemporaryDirectory(prefix="bench_training_")
     data = Path(args.data).resolve() if args.data else Path(tmp.name) / "synthetic"
-    if "tiny" in args.sizes:
+    if {"tiny", "design"} & set(args.sizes):
         _ensure_tiny_data(data)
     print(f"# training throughput; machine: {_machine(args.threads)}; device {_device_name(args.device)}; "
           f"amp {args.amp}", flush=True)
@@ -237,8 +253,8 @@ def main(argv=None) -> int:
         env["CUDA_VISIBLE_DEVICES"] = ""
     rows, expected = [], 0
     for size in args.sizes:
-        iters = args.iters or (20 if size == "tiny" else 2)
-        warmup = args.warmup if args.warmup is not None else (3 if size == "tiny" else 1)
+        iters = args.iters or (20 if size in ("tiny", "design") else 2)
+        warmup = args.warmup if args.warmup is not None else (3 if size in ("tiny", "design") else 1)
         cases = list(CASES[size]) + ([FP16_KNOB] if size == "knobs" and args.device == "cuda" else [])
         if size == "knobs" and args.device == "cpu" and not _cpu_has_bf16():
             # Emulated bf16 (no AVX512-BF16 / AMX): the tiny pre-training step was 20x slower than float32 on this
@@ -269,9 +285,9 @@ def main(argv=None) -> int:
                 _write_json(Path(args.json), rows)
     lines = ["", "| size | job | model | device | params (M) | batch | s / step | samples / s | peak RSS (GB) | "
              "peak GPU (GB) |", "|" + " --- |" * 10]
-    if not any(r["size"] != "knobs" for r in rows):
+    if not any(r["size"] not in ("knobs", "design") for r in rows):
         lines = []
-    for r in (r for r in rows if r["size"] != "knobs"):
+    for r in (r for r in rows if r["size"] not in ("knobs", "design")):
         gpu = "-" if r["gpu_peak_gb"] is None else f"{r['gpu_peak_gb']:.1f}"
         lines.append(f"| {r['size']} | {r['kind']} | {r['name']} | {r['device']} | {r['params_m']:.2f} | "
                      f"{r['batch']} | {r['s_per_step']:.2f} | {r['samples_per_s']:.3g} | {r['peak_rss_gb']:.1f} | "
@@ -283,6 +299,17 @@ def main(argv=None) -> int:
             lines.append(f"\n{size}: pre-training step / fine-tuning step of the same detector = "
                          f"{pre[0]['s_per_iter'] / ft[0]['s_per_iter']:.2f} "
                          f"(per iteration; batches {pre[0]['batch']} / {ft[0]['batch']})")
+    design = [r for r in rows if r["size"] == "design"]
+    if design:
+        lines += ["", "Tiny fine-tuning step, today's heads against the previous design (separate CenterPoint branches, "
+                  "BEVFusion's resample-then-convolve map head), same data and batch:", "",
+                  "| detector | batch | s / step (previous) | s / step (now) | samples / s (now) | previous / now |",
+                  "|" + " --- |" * 6]
+        for r in (r for r in design if r["kind"] == "fine-tune"):
+            prev = next((q for q in design if q["kind"] == "previous" and q["name"] == r["name"]), None)
+            if prev:
+                lines.append(f"| {r['name']} | {r['batch']} | {prev['s_per_step']:.2f} | {r['s_per_step']:.2f} | "
+                             f"{r['samples_per_s']:.3g} | {prev['s_per_step'] / r['s_per_step']:.2f}x |")
     knobs = [r for r in rows if r["size"] == "knobs"]
     base = next((r for r in knobs if r["kind"] == "baseline"), None)
     if knobs:

@@ -86,3 +86,39 @@ def test_map_grid_of_no_whole_cells_is_a_config_error():
     with pytest.raises(ConfigError, match=r"map_range along y .* \[-8.3, 8\) is 32.6 cells of 0.5, not a whole "
                                           r"number; use a max of 7.7 or 8.2"):
         BEVSegHead(1, geometry=_geometry([-8, -8, 8, 8], [-8, -8.3, 8, 8], 0.5))
+
+
+def test_conv_first_convolves_on_the_input_grid_then_resamples():
+    # float64 reference: convs (conv-BN-ReLU, eval statistics) on the 2 m input map, bilinear resampling of
+    # their output onto the 0.5 m map cells, then the 1x1 classifier.
+    torch.manual_seed(0)
+    geo = _geometry([-16, -16, 16, 16], [-16, -16, 16, 16], 0.5)
+    head = BEVSegHead(4, geometry=geo, channels=5, num_convs=2, conv_first=True).double().eval()
+    for m in head.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.3, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 4, 16, 16, dtype=torch.float64)
+    F = torch.nn.functional
+    t = x
+    for conv, bn in ((head.convs[0], head.convs[1]), (head.convs[3], head.convs[4])):
+        t = F.conv2d(t, conv.weight, None, padding=1)
+        t = (t - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+        t = torch.relu(t * bn.weight[:, None, None] + bn.bias[:, None, None])
+    # bilinear resampling by hand: output cell centre (x, y) in input-cell units, align_corners=False
+    c = -16 + 0.25 + 0.5 * torch.arange(64, dtype=torch.float64)  # output cell centres (m)
+    u = (c + 16) / 2 - 0.5  # continuous input index of each centre
+    i0 = u.floor().long()
+    w1 = u - i0
+    lo, hi = i0.clamp(0, 15), (i0 + 1).clamp(0, 15)
+    w_lo = torch.where(i0 < 0, 0.0, 1 - w1)  # zero padding: a sample outside the map contributes nothing
+    w_hi = torch.where(i0 + 1 > 15, 0.0, w1)
+    rows = t[:, :, lo, :] * w_lo[:, None] + t[:, :, hi, :] * w_hi[:, None]  # along y
+    res = rows[:, :, :, lo] * w_lo + rows[:, :, :, hi] * w_hi  # along x
+    want = F.conv2d(res, head.classifier.weight, head.classifier.bias)
+    got = head(x)
+    assert got.shape == (2, len(head.map_classes), 64, 64)
+    assert torch.allclose(got, want, atol=1e-10)
+    # the default order (BEVFusion's) differs: resampling first
+    head.conv_first = False
+    assert not torch.allclose(head(x), want, atol=1e-3)

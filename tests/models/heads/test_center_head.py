@@ -437,3 +437,52 @@ def test_boxes_whose_size_under_or_overflows_are_dropped():
     preds[0]["dim"][0, 1, car // nx, car % nx] = 200.0
     (pred,) = head.predict(preds)
     assert len(pred["boxes_3d"]) == len(boxes) - 1
+
+
+def test_shared_branches_are_one_trunk_and_separate_final_convs():
+    # Reference in float64, written out layer by layer: trunk conv-BN-ReLU, then each output's own final conv
+    # on the trunk's output (the head runs the finals as one stacked conv; this checks that it is the same sum
+    # and that every output reads its own slice).
+    torch.manual_seed(3)
+    head = _head(shared_branches=True).double().eval()
+    for m in head.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 8, 20, 20, dtype=torch.float64)
+    out = head(x)
+    F = torch.nn.functional
+
+    def conv_bn_relu(mod, t):
+        t = F.conv2d(t, mod.conv.weight, None, padding=1)
+        bn = mod.bn
+        t = (t - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + bn.eps)
+        return torch.relu(t * bn.weight[:, None, None] + bn.bias[:, None, None])
+
+    shared = conv_bn_relu(head.shared_conv, x)
+    for task, preds in zip(head.task_heads, out):
+        assert "trunk" in dict(task.named_children()) and len(task.trunk) == 1
+        hidden = conv_bn_relu(task.trunk[0], shared)
+        for name, pred in preds.items():
+            last = getattr(task, name)
+            assert len(last) == 1  # no hidden layer of its own
+            want = F.conv2d(hidden, last[0].weight, last[0].bias, padding=1)
+            assert pred.shape == want.shape and torch.allclose(pred, want, atol=1e-10), name
+    # the heatmap's prior bias and the branch names survive; far fewer hidden-layer weights than separate branches
+    assert torch.allclose(head.task_heads[2].heatmap[0].bias, torch.full((2,), -2.19, dtype=torch.float64))
+    n_sep = sum(p.numel() for p in _head().parameters())
+    assert sum(p.numel() for p in head.parameters()) < 0.5 * n_sep
+
+
+def test_shared_branches_learn_and_need_equal_depths():
+    torch.manual_seed(1)
+    head = _head(shared_branches=True)
+    boxes, labels = _gt()
+    losses = head.loss(head(torch.randn(2, 8, 20, 20)), boxes, labels)
+    sum(losses.values()).backward()
+    for name, p in head.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    for t, task in enumerate(head.task_heads):  # the trunk gets the heatmap's gradient in every task
+        assert task.trunk[0].conv.weight.grad.abs().sum() > 0, t
+    with pytest.raises(ConfigError, match="same num_conv"):
+        _head(shared_branches=True, num_heatmap_convs=3)

@@ -258,6 +258,7 @@ class CenterHead(nn.Module):
 
         self.shared_conv = ConvModule(in_channels, share_conv_channel, 3, padding=1, norm_cfg=norm_cfg,
                                       act_cfg=RELU_INPLACE, where="CenterHead.shared_conv")
+        self.shared_branches = bool(shared_branches)
         self.task_heads = nn.ModuleList()
         for names in self.task_class_names:
             task_heads = {k: tuple(v) for k, v in heads.items()}
