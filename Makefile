@@ -17,7 +17,7 @@ DEMO_WORK_DIR ?= work_dirs/demo
 DEMO_DATA ?= data/synthetic
 PYTEST_ARGS ?=
 
-.PHONY: setup demo toy-demo test test-slow bench bench-anchors lint clean system-deps
+.PHONY: setup demo toy-demo test test-slow bench bench-anchors bench-readme lint clean system-deps
 
 setup: $(STAMP)
 
@@ -78,6 +78,23 @@ $(ANCHORS_STAMP):
 
 bench-anchors: $(ANCHORS_STAMP)
 	@set -e; for b in $(KERNEL_BENCHES); do echo "== $$b"; PYTHONPATH=plugin $(ANCHORS_PY) "$$b" $(BENCH_ANCHORS_ARGS); done
+
+# The README's benchmark table, regenerated from what the scripts print: the kernel benchmarks as bench-anchors runs
+# them, each with --json $(BENCH_README_DIR)/<name>.json, then bench_training.py --sizes design (the main venv;
+# BENCH_TRAINING_ARGS goes to it, e.g. "--threads 1"), then benchmarks/readme_table.py rewrites the lines between
+# README.md's benchmarks:start / benchmarks:end markers from those files (the machine named from them). The folder's
+# old JSON files are removed first, so that a benchmark that no longer runs leaves no stale row.
+BENCH_README_DIR := work_dirs/bench_readme
+BENCH_TRAINING_ARGS ?=
+
+bench-readme: $(ANCHORS_STAMP) setup
+	@set -e; mkdir -p $(BENCH_README_DIR); rm -f $(BENCH_README_DIR)/*.json; \
+	for b in $(KERNEL_BENCHES); do echo "== $$b"; PYTHONPATH=plugin $(ANCHORS_PY) "$$b" \
+		--json $(BENCH_README_DIR)/$$(basename "$$b" .py).json $(BENCH_ANCHORS_ARGS); done; \
+	echo "== benchmarks/bench_training.py --sizes design"; \
+	$(PY) benchmarks/bench_training.py --sizes design --json $(BENCH_README_DIR)/bench_training_design.json \
+		$(BENCH_TRAINING_ARGS); \
+	$(PY) benchmarks/readme_table.py --dir $(BENCH_README_DIR)
 
 # ruff (style, imports, line length) and the package's layering (the import-linter contracts in pyproject.toml).
 lint: setup

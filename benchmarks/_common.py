@@ -7,6 +7,8 @@ Not a benchmark itself (the name does not match ``bench_*.py``, so ``make bench`
 from __future__ import annotations
 
 import argparse
+import datetime
+import importlib.metadata
 import json
 import os
 import platform
@@ -64,8 +66,39 @@ def device_name(device) -> str:
     return torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
 
 
+ANCHOR_PACKAGES = ("numpy", "spconv", "nerfacc")  # versions recorded in ``machine["packages"]`` (None: absent)
+
+
+def _package_version(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def machine() -> dict:
+    """The machine a benchmark ran on, as ``benchmarks/readme_table.py`` names it in the README: the CPU's model
+    name, its cores, the memory, torch and its threads, the Python, the anchor libraries' versions and the date
+    (UTC, ISO 8601, when the JSON was written)."""
+    try:
+        memory_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (OSError, ValueError, AttributeError):
+        memory_gib = None
+    return {
+        "cpu": cpu_name(),
+        "cores": os.cpu_count(),
+        "memory_gib": memory_gib,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "packages": {name: _package_version(name) for name in ANCHOR_PACKAGES},
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
 def meta(device) -> dict:
-    """Where the numbers come from: the machine, the device, the versions, the command line."""
+    """Where the numbers come from: the machine, the device, the versions, the command line (``machine``: the
+    fields of :func:`machine`)."""
     device = torch.device(device)
     out = {
         "argv": sys.argv,
@@ -77,6 +110,7 @@ def meta(device) -> dict:
         "load_average": list(os.getloadavg()),
         "device": str(device),
         "device_name": device_name(device),
+        "machine": machine(),
     }
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
