@@ -197,7 +197,7 @@ def child(spec: dict) -> dict:
     return {"batch": batch, "accumulate": accum, "iters": len(t), "s_per_iter": dt / max(1, len(t)),
             "s_per_step": dt / max(1, len(t) // accum), "samples_per_s": samples / dt,
             "peak_rss_gb": _peak_rss_gb(), "gpu_peak_gb": gpu_gb, "device": device, "params_m": params,
-            "overrides": spec["overrides"]}
+            "overrides": spec["overrides"], "threads": int(spec["threads"])}
 
 
 def _device_name(device: str) -> str:

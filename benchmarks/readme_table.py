@@ -301,10 +301,13 @@ def row_training_design(p: Payload) -> list[str]:
         refs.append(f"{r['name']}: {fmt_s(prev['s_per_step'])}/step")
         ratios.append(f"{r['name']} {fmt_ratio(prev['s_per_step'] / r['s_per_step'])}")
     iters = sorted({int(r["iters"]) for r in rows})
+    threads = sorted({int(r["threads"]) for r in rows if isinstance(r.get("threads"), int)})
+    thr = (f"{', '.join(map(str, threads))} thread{'' if threads == [1] else 's'}" if threads
+           else "threads not recorded in its JSON")
     devices = sorted({str(r["device"]) for r in rows})
     settings = (f"`--sizes design`: the tiny detectors' fine-tuning step (the real training loop), today's heads "
                 f"vs the previous design; {', '.join(map(str, iters))} timed step{'' if iters == [1] else 's'}; "
-                f"threads not recorded in its JSON; {', '.join(devices)}")
+                f"{thr}; {', '.join(devices)}")
     return [settings, "; ".join(ours) or "-", "previous heads: " + "; ".join(refs) if refs else "-",
             "; ".join(ratios) or "-"]
 
