@@ -301,8 +301,8 @@ def main(argv=None) -> int:
                          f"(per iteration; batches {pre[0]['batch']} / {ft[0]['batch']})")
     design = [r for r in rows if r["size"] == "design"]
     if design:
-        lines += ["", "Tiny fine-tuning step, today's heads against the previous design (separate CenterPoint branches, "
-                  "BEVFusion's resample-then-convolve map head), same data and batch:", "",
+        lines += ["", "Tiny fine-tuning step, today's heads against the previous design (separate CenterPoint "
+                  "branches, BEVFusion's resample-then-convolve map head), same data and batch:", "",
                   "| detector | batch | s / step (previous) | s / step (now) | samples / s (now) | previous / now |",
                   "|" + " --- |" * 6]
         for r in (r for r in design if r["kind"] == "fine-tune"):

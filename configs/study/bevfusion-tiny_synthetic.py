@@ -17,10 +17,11 @@ seeds = [0, 1, 2]
 # detectors from scratch"), where validation mAP still rose 6 points over the last fifth, so 100 % from scratch
 # is not yet converged at this length. At 600 iterations (the previous default) the study measured how soon a
 # model starts to learn, not how well it ends. Every ratio gets the same iterations. Cost: a fine-tune is about
-# 65 min at one thread (two side by side), so the whole study (3 seeds x 4 ratios x 2 inits + 3 pre-trainings of
-# 8 epochs) is about 27 CPU-hours: run two study processes (OMP_NUM_THREADS=1 each, e.g. `--seeds 0` and
-# `--seeds 1 2`: they share the work dir and never train the same run twice); `--report` prints the table of
-# the runs finished so far, and an interrupted study resumes where it stopped.
+# 80 min at one thread beside another one-thread run (1.9 s per iteration with the tiny configs' shared-branch
+# heads, 2026-12-22; 3.6-4.0 s with the previous heads), so the whole study (3 seeds x 4 ratios x 2 inits + 3
+# pre-trainings of 8 epochs) is about 33 CPU-hours: run two study processes (OMP_NUM_THREADS=1 each, e.g.
+# `--seeds 0` and `--seeds 1 2`: they share the work dir and never train the same run twice); `--report` prints
+# the table of the runs finished so far, and an interrupted study resumes where it stopped.
 pretrain_options = {"train_cfg.max_epochs": 8}
 finetune_iters = 2400
 metrics = ["mAP", "NDS", "car_AP", "mIoU"]
