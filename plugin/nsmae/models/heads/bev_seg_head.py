@@ -66,7 +66,8 @@ class BEVSegHead(nn.Module):
         conv_first: run the conv layers on the input map and resample their output onto the map grid (then the
             1x1 classifier), instead of BEVFusion's resample-then-convolve. Where the map grid is finer than the
             input (the tiny configs: 0.5 m from 1 m) the convs then cost (input cells / map cells) of the
-            default: 4x fewer FLOPs there, and a quarter of the resampled channels' backward.
+            default: 4x fewer FLOPs there, and ``channels`` instead of ``in_channels`` resampled (the tiny configs:
+            64 instead of 128).
     """
 
     def __init__(
